@@ -9,35 +9,44 @@ ground-truth PMI. Then Table II: surface metrics for a male-like and a female-li
 5 clearance/tilt configurations.
 
 Methods: 'paper' (II-C: FPFH + FGR + ICP, ±10 % scale loop), 'ours' (the default of
-`echogui estimate`: multi-start multi-atlas, core/atlas.py), 'template' (the patient-frame
-template fit 'ours' was before) and 'atlas' (template fit, then atlases started from it).
-'ours' and 'atlas' are evaluated leave-one-out: the subject's own phantom is never in its
-atlas. The multi-start's few settings (3 starts 8 cm apart, 2 cm start clouds, 5 atlases
-refined on their 1 cm copies, the templates as members) were chosen for speed at equal
-accuracy on these same held-out trials, so the figures are not those of an untouched test set.
+`echogui estimate`: multi-start multi-atlas, then the chest shape model, core/shape_model.py),
+'multiatlas' ('ours' without the shape model: what 'ours' was until 2026-12-16), 'template'
+(the patient-frame template fit) and 'atlas' (template fit, then atlases started from it).
+'ours', 'multiatlas' and 'atlas' are evaluated leave-one-out: the subject's own phantom is in
+neither its atlases nor its shape model. The multi-start's few settings (3 starts 8 cm
+apart, 2 cm start clouds, 5 atlases refined on their 1 cm copies, the templates as members)
+were chosen for speed at equal accuracy on trial set 0; the shape model's settings are its
+first ones (λ 1, all modes, 30 iterations, pairs 20 -> 8 mm), measured on all four sets and
+not tuned (variations in the note of issue 4 were all within noise or worse).
 
-Figures (2026-12-16, 11 phantoms x 3 trials, `--methods paper,ours,template,atlas`):
-  method     mean e_∥  worst   within-subject SD  converged  median registration (in-process)
-  paper      30.0 mm   218 mm  30.1 mm             79 %       3.2 s
-  ours        8.5 mm  19.3 mm   1.1 mm            100 %       0.46 s
-  template   19.9 mm   153 mm  20.3 mm             82 %       1.1 s
-  atlas      16.4 mm   183 mm  28.1 mm             94 %       2.0 s
-  ('ours' worst case: male_muscular, 17-19 mm, every atlas medial and high of its PMI;
-  surface, unaligned: RMSE 1.3 mm, e95 2.1 mm)
-  'ours' on fresh trials (`--methods ours --no-surface --trial-set N`; nothing tuned on them):
-  set 1 (validation) 8.2 mm mean, 22.9 mm worst, SD 1.6 mm, 100 %; set 2 (test) 8.6 mm,
-  22.1 mm, 1.4 mm, 100 %; worst subject male_muscular in both (21 mm mean). No atlas fits that
-  body (two-sided cost 6-11 mm rms): the mapped points float 12-27 mm above its PMI, which lies
-  under the pectoral edge, and the nearest skin point slides medially and toward the head.
-  Measured on sets 0/1, not adopted: per-axis affine regularisation (width freer, λ x0.5-0.05),
-  a width (x) scale search 0.95-1.1 per atlas, a second affine on the atlas within 5-8 cm of
-  p_T, projecting each atlas point along its mapped normal or -anterior, a trunk-width ratio
-  (scan vs atlas mesh) on the lateral offset; fusing the atlas points' nearest skin points
-  (mean 8.2/7.5/8.1 mm, worst 19.8/18.4/21.0 mm, SD 1.3/2.2/2.0 mm on sets 0/1/2) is the
-  closest, but worse on set 0's worst case and on the SD.
+Figures (2026-12-16, 11 phantoms x 3 trials, `--methods paper,ours,multiatlas,template,atlas`):
+  method      mean e_∥  worst    within-subject SD  ICC(1,1)  converged  median registration
+  paper       30.0 mm   218 mm   30.1 mm            0.63       79 %       2.4 s
+  ours         4.7 mm   15.6 mm   1.8 mm            0.72      100 %       0.36 s
+  multiatlas   8.5 mm   19.3 mm   1.1 mm            0.94      100 %       0.22 s
+  template    19.9 mm   153 mm   20.3 mm            0.47       82 %       0.83 s
+  atlas       16.4 mm   183 mm   28.1 mm            0.17       94 %       1.4 s
+  surface, unaligned: RMSE 1.3 mm, e95 2.1 mm (male_muscular, female_muscular, 5 configs each)
+  Fresh trials (`--methods ours,multiatlas --no-surface --trial-set N`):
+    set 1: ours 4.6 / 13.8 / 1.6 mm / 100 %   multiatlas 8.2 / 22.9 / 1.6 mm / 100 %
+    set 2: ours 5.2 / 16.0 / 1.3 mm / 100 %   multiatlas 8.6 / 22.1 / 1.4 mm / 100 %
+    set 3: ours 4.6 / 15.1 / 1.4 mm / 100 %   multiatlas 8.5 / 17.7 / 1.8 mm / 100 %
+  (mean / worst / within-subject SD / converged). The worst subject is male_muscular for
+  both (ours 11.6-14.9 mm mean, multiatlas 17.6-21.2): no shipped body has both its sex and
+  its build, so every atlas point floats 12-27 mm above its PMI (which lies under the
+  pectoral edge) and the nearest skin point slides medially and headward; the shape model
+  combines the bodies and lands nearer. Its remaining error is lateral -6, headward +7 mm.
+  The within-subject SD of 'ours' is higher than multiatlas's on set 0 (1.8 vs 1.1 mm; about
+  equal on sets 1-3: 1.3-1.6 against 1.4-1.8); its ICC is lower mostly because the subjects'
+  mean errors are closer together (a smaller between-subject spread), the SD being the
+  target's measure of repeatability.
+  Measured on sets 0/1 for multiatlas, not adopted: per-axis affine regularisation, a width
+  scale search per atlas, a local second affine near p_T, projecting atlas points along
+  their normals or -anterior, a trunk-width ratio, fusing the atlas points' nearest skin
+  points (closest: 8.2/7.5/8.1 mm mean, 19.8/18.4/21.0 mm worst, SD 1.3/2.2/2.0 mm).
 
     .venv/bin/python benchmarks/accuracy.py [--trials 3] [--out DIR] [--phantoms a,b] [--no-surface]
-                                            [--methods paper,ours,template,atlas] [--trial-set N]
+                                            [--methods paper,ours,multiatlas,template,atlas] [--trial-set N]
 
 Writes DIR/TRIALS_<method>.csv (contract format, for `echogui
 evaluate-trials`) and DIR/accuracy.json, and prints one table.
@@ -97,9 +106,10 @@ def run_trials(phantoms, n_trials, methods, templates, trial_set=0):
             t_pre = time.perf_counter() - t0
             for m in methods:
                 t0 = time.perf_counter()
-                # 'ours' and 'atlas' use every phantom as an atlas: leave-one-out, never the
-                # subject's own body (the templates come from the *_average bodies, never tested)
-                rp = RegistrationParams(method=m, atlas_exclude=(name,) if m in ("ours", "atlas") else ())
+                # 'ours', 'multiatlas' and 'atlas' use every phantom as an atlas: leave-one-out,
+                # never the subject's own body (the templates come from the *_average bodies,
+                # never tested)
+                rp = RegistrationParams(method=m, atlas_exclude=(name,) if m in ("ours", "multiatlas", "atlas") else ())
                 reg = register(pre.points, pre.normals, "auto", rp, templates=templates)
                 pp = probe_pose(pre.points, reg.template_point_B)
                 t_reg = time.perf_counter() - t0
@@ -147,7 +157,8 @@ def main(argv=None):
     ap.add_argument("--out", default="benchmarks/out/accuracy")
     ap.add_argument("--phantoms", default="")
     ap.add_argument("--methods", default="paper,ours",
-                    help="comma-separated: paper, ours (multi-start multi-atlas, leave-one-out), template "
+                    help="comma-separated: paper, ours (multi-atlas + shape model, leave-one-out), multiatlas "
+                         "(ours without the shape model), template "
                          "(patient-frame template fit), atlas (template fit, then atlases from it; leave-one-out)")
     ap.add_argument("--no-surface", action="store_true")
     ap.add_argument("--trial-set", type=int, default=0,

@@ -49,6 +49,20 @@ def test_estimate_writes_pose_json(files, capsys):
     assert np.array(pose["probe_pose"]).shape == (4, 4)
 
 
+def test_the_shape_model_is_recorded_and_multiatlas_leaves_it_out(files, tmp_path):
+    d, tdir, _, _ = files
+    for method in ("ours", "multiatlas"):
+        assert main(["estimate", str(d / "raw.ply"), "-o", str(tmp_path / f"{method}.json"), "--template", "male",
+                     "--templates-dir", str(tdir), "--method", method, "--quiet"]) == 0
+    ours, multi = (json.loads((tmp_path / f"{m}.json").read_text()) for m in ("ours", "multiatlas"))
+    assert ours["method"] == "ours" and multi["method"] == "multiatlas"
+    sm = ours["registration_info"]["shape_model"]
+    assert isinstance(sm["used"], bool) and (sm["used"] or sm["reason"])
+    assert "shape_model" not in multi["registration_info"]
+    # the stage before the shape model is the same fit: its point is the multiatlas point
+    assert np.allclose(sm["multiatlas_point_B"], multi["template_point_m"])
+
+
 def test_same_input_same_pose(files, tmp_path):
     d, tdir, _, _ = files
     for name in ("a.json", "b.json"):

@@ -22,6 +22,12 @@ def test_atlas_cloud_is_a_chest_front_with_its_pmi_on_a_ray():
     lm = ph.landmarks_m
     assert a.points[:, 0].max() < lm["shoulder_joint_left"][0]
     assert a.points[:, 1].min() >= lm["xiphisternal_junction"][1] - 0.0801
+    # the body itself, for the shape model: hm08 vertex order, its chest front marked
+    assert np.array_equal(a.vertices, ph.vertices)
+    chest = a.vertices[a.chest]
+    assert 300 < len(chest) < 600
+    assert chest[:, 1].min() >= lm["xiphisternal_junction"][1] - 0.0801
+    assert chest[:, 0].max() < lm["shoulder_joint_left"][0] and chest[:, 2].min() > 0.5 * ph.pmi_m[2]
 
 
 def test_memoised_and_exclusion():
@@ -145,7 +151,7 @@ def test_disk_cache_round_trip_and_a_corrupt_file_is_rebuilt(tmp_path, monkeypat
     assert len(files) == 1 and files[0] == A._cache_path(names, 0.005, None)
     back = A._read_disk_cache(names, 0.005, None)
     for n in names:
-        for k in ("points", "normals", "p_T", "n_T"):
+        for k in ("points", "normals", "p_T", "n_T", "vertices", "chest"):
             assert np.array_equal(getattr(back[n], k), getattr(built[n], k))
         assert back[n].sex == built[n].sex and back[n].meta == built[n].meta
     assert A._read_disk_cache(["male_thin"], 0.005, None) is None  # another set: another file

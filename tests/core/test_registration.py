@@ -209,13 +209,42 @@ def test_ours_on_a_large_cup():
     # rightly not converged); the other large-cup bodies of the atlas do.
     pre, r, gt = _held_out("female_short_large", 4)
     assert r.converged, r.reason
-    assert _tangential(pre, r.template_point_B, gt) < 0.020  # benchmark: 10-12 mm
+    assert _tangential(pre, r.template_point_B, gt) < 0.008  # measured 4.0 mm (12.6 without the shape model)
     # the template fit must not claim success when it is not good
     pre, rt, gt = _held_out("female_short_large", 4, TEMPLATE)
     if rt.converged:
         assert _tangential(pre, rt.template_point_B, gt) < 0.020
     else:
         assert "fitness" in rt.reason
+
+
+def test_ours_shape_model_reaches_a_body_no_atlas_fits():
+    # male_muscular: no shipped body has both its sex and its build, so the fused atlas
+    # point stays high and medial of its PMI; the shape model combines the bodies
+    p = RegistrationParams(method="multiatlas", atlas_exclude=("male_muscular",))
+    pre, rm, gt = _held_out("male_muscular", 5, p)
+    _, r, _ = _held_out("male_muscular", 5)
+    e, e_multi = _tangential(pre, r.template_point_B, gt), _tangential(pre, rm.template_point_B, gt)
+    assert rm.method == "multiatlas" and "shape_model" not in rm.info
+    assert r.method == "ours" and r.converged, r.reason
+    sm = r.info["shape_model"]
+    assert sm["used"] and "male_muscular" not in sm["members"] and sm["start"] in sm["members"]
+    assert np.array_equal(sm["multiatlas_point_B"], rm.template_point_B)  # the same fit before it
+    assert e < 0.016 and e < e_multi - 0.003  # measured 13.6 mm against 18.0
+    assert sm["shift_m"] < 0.030 and sm["rms_m"] < 0.004 and "shape_model_s" in r.info["timings_s"]
+
+
+def test_a_failed_shape_model_fit_leaves_the_atlas_point():
+    from echogui.core.shape_model import ShapeModelParams
+
+    name = "male_tall_slim"
+    pre, rm, _ = _held_out(name, 3, RegistrationParams(method="multiatlas", atlas_exclude=(name,)))
+    for sp, why in ((ShapeModelParams(max_shift_m=0.0005), "kept the atlases'"),
+                    (ShapeModelParams(min_pairs=10 ** 6), "pairs"),
+                    (ShapeModelParams(min_members=20), "fewer than 20 bodies")):
+        _, r, _ = _held_out(name, 3, RegistrationParams(atlas_exclude=(name,), shape_model_params=sp))
+        assert not r.info["shape_model"]["used"] and why in r.info["shape_model"]["reason"]
+        assert np.array_equal(r.template_point_B, rm.template_point_B) and r.converged
 
 
 def test_ours_is_deterministic_whatever_the_thread_count():
@@ -237,7 +266,7 @@ def test_ours_records_every_start_and_keeps_the_patient_frame():
     R = r.T_B_template[:3, :3] / r.scale
     assert R[:, 1] @ np.array([0, 1.0, 0]) > np.cos(np.radians(30))
     assert R[:, 2] @ np.array([0, 0, 1.0]) > np.cos(np.radians(30))
-    assert set(r.info["timings_s"]) == {"atlases_s", "starts_s", "refine_s"}
+    assert set(r.info["timings_s"]) == {"atlases_s", "starts_s", "refine_s", "shape_model_s"}
 
 
 def test_ours_template_choice_restricts_the_atlas_by_sex():

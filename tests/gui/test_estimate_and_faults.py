@@ -30,6 +30,8 @@ def test_reprocess_offline_with_changed_parameters(window, qtbot, tmp_path):
     assert saved["params"]["exclude_subject"] == "male_stocky"
     info = c.pose["registration_info"]
     assert info["atlas_excluded"] == ["male_stocky"] and "male_stocky" not in info["atlas_costs_m"]
+    assert "male_stocky" not in info["shape_model"].get("members", [])
+    assert "best atlas" in page.results.text() and "shape model" in page.results.text()
     assert (s.path / "clean.ply").is_file()
     for layer in ("preprocessed", "aligned_template", "probe"):
         assert window.viewport.has_layer(layer), layer
@@ -79,3 +81,19 @@ def test_device_faults_give_one_clear_message_each(window, qtbot):
     with qtbot.waitSignal(window.stop_requested, timeout=1000):
         window.stop_button.click()
     c.devices = None
+
+
+def test_method_line_says_whether_the_shape_model_moved_the_point():
+    from echogui.gui.pages.estimate import method_text
+
+    used = {"method": "ours", "registration_info": {"best_atlas": "male_heavy", "shape_model": {
+        "used": True, "rms_m": 0.0022, "shift_m": 0.0094}}}
+    assert method_text(used) == ("Method ours: best atlas male_heavy; shape model fitted (2.2 mm off the scan), "
+                                 "point moved 9.4 mm from the atlases'")
+    refused = {"method": "ours", "registration_info": {"best_atlas": "template:male", "shape_model": {
+        "used": False, "reason": "only 12 model/scan pairs within 8 mm"}}}
+    assert method_text(refused).endswith("shape model not used: only 12 model/scan pairs within 8 mm")
+    assert method_text({"method": "paper", "registration_info": {}}) == "Method paper"
+    assert method_text({"method": "multiatlas", "registration_info": {"best_atlas": "x"}}) == \
+        "Method multiatlas: best atlas x"
+    assert method_text({}) == ""

@@ -14,9 +14,11 @@ def add_arguments(p):
                    help="chest template; auto tries both and keeps the better fit")
     axis_argument(p, "--head-axis", "+y", "patient's head direction in {B}")
     axis_argument(p, "--anterior-axis", "+z", "out of the patient's chest in {B}")
-    p.add_argument("--method", choices=("ours", "template", "atlas", "paper"), default="ours",
-                   help="ours: every shipped body and both templates as annotated atlases, several starts "
-                        "each in the patient frame, the best fits' points fused; template: one chest "
+    p.add_argument("--method", choices=("ours", "multiatlas", "template", "atlas", "paper"), default="ours",
+                   help="ours: multiatlas, then a statistical shape model of the shipped bodies fitted to "
+                        "the scan carries the PMI; multiatlas: every shipped body and both templates as "
+                        "annotated atlases, several starts each in the patient frame, the best fits' points "
+                        "fused; template: one chest "
                         "template, patient-frame init, flip rejection, robust scaled and affine fit; "
                         "atlas: template, then the atlases started from its fit; paper: II-C as published")
     p.add_argument("--standoff-m", type=float, default=0.05, help="pre-contact distance along the normal")

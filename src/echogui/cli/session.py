@@ -19,7 +19,7 @@ def add_arguments(p):
     r.add_argument("--calibration", metavar="CALIBRATION.json",
                    help="use this calibration instead of the session's (it is copied in)")
     r.add_argument("--template", choices=["male", "female", "auto"], default="auto")
-    r.add_argument("--method", choices=["ours", "template", "atlas", "paper"], default="ours")
+    r.add_argument("--method", choices=["ours", "multiatlas", "template", "atlas", "paper"], default="ours")
     axis_argument(r, "--head-axis", "+y", "patient head direction in {B}")
     axis_argument(r, "--anterior-axis", "+z", "out-of-chest direction in {B}")
 

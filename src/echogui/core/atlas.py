@@ -21,8 +21,9 @@ phantom of ``resources/phantoms`` is an atlas with its own ground-truth PMI:
 ``exclude`` removes atlases by name: benchmarks pass the subject's own phantom
 (leave-one-out); in real use nothing is excluded.
 
-The steps above are the 'atlas' method (one start, from the template fit). 'ours', the
-default, is ``register_multistart`` at the end of this file: no template stage; every atlas
+The steps above are the 'atlas' method (one start, from the template fit). 'multiatlas'
+(and the first stage of 'ours', the default, which ends with core/shape_model.py fitted from
+this result) is ``register_multistart`` at the end of this file: no template stage; every atlas
 (and both templates, as members) starts from 3 patient-frame placements 8 cm apart along
 the head axis on 2 cm voxel copies of atlas and scan, one coarse robust ICP each (45
 starts, ~3 ms each); the best start of each atlas is kept, the ``refine`` best atlases get
@@ -62,6 +63,10 @@ class Atlas:
     n_T: np.ndarray
     sex: str = ""
     meta: dict = field(default_factory=dict, repr=False)
+    # the body's hm08 mesh vertices in {P} and which of them are chest front (the crop below,
+    # facing up): what core/shape_model.py builds its model from; None for the templates
+    vertices: np.ndarray | None = field(default=None, repr=False)
+    chest: np.ndarray | None = field(default=None, repr=False)
 
 
 _CACHE: dict = {}
@@ -108,8 +113,15 @@ def build_atlas(name: str, pitch_m: float = 0.005, directory: Path | None = None
     chest_floor = 0.5 * float(ph.pmi_m[2])
     keep = ok & (nrm[:, 2] > min_normal_z) & (pts[:, 2] > chest_floor)
     sex = str(ph.meta.get("sex", ""))
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(ph.vertices),
+                                     o3d.utility.Vector3iVector(ph.faces.astype(np.int32)))
+    vn = np.asarray(mesh.compute_vertex_normals().vertex_normals)  # hm08 winds its faces outward
+    V = ph.vertices
+    chest = ((V[:, 0] > x_lo) & (V[:, 0] < x_hi) & (V[:, 1] > y_lo) & (V[:, 1] < y_hi)
+             & (vn[:, 2] > min_normal_z) & (V[:, 2] > chest_floor))
     return Atlas(name=name, points=pts[keep], normals=nrm[keep], p_T=ph.pmi_m.copy(), n_T=ph.pmi_normal.copy(),
-                 sex=sex, meta={"pitch_m": pitch_m, "n_points": int(keep.sum())})
+                 sex=sex, meta={"pitch_m": pitch_m, "n_points": int(keep.sum())},
+                 vertices=np.asarray(V, float), chest=chest)
 
 
 def load_atlases(exclude=(), pitch_m: float = 0.005, directory: Path | None = None) -> dict[str, Atlas]:
@@ -176,7 +188,8 @@ def _read_disk_cache(names, pitch_m, directory):
             for i, n in enumerate(names):
                 meta = json.loads(str(z[f"meta{i}"]))
                 out[n] = Atlas(name=n, points=z[f"points{i}"], normals=z[f"normals{i}"], p_T=z[f"p_T{i}"],
-                               n_T=z[f"n_T{i}"], sex=meta.pop("sex"), meta=meta)
+                               n_T=z[f"n_T{i}"], sex=meta.pop("sex"), meta=meta, vertices=z[f"vertices{i}"],
+                               chest=z[f"chest{i}"])
             return out
     except Exception:  # noqa: BLE001 - a bad cache is rebuilt
         return None
@@ -195,7 +208,8 @@ def _write_disk_cache(atlases, pitch_m, directory):
         for i, n in enumerate(names):
             a = atlases[n]
             arrays.update({f"points{i}": a.points, f"normals{i}": a.normals, f"p_T{i}": a.p_T, f"n_T{i}": a.n_T,
-                           f"meta{i}": np.array(json.dumps(dict(a.meta, sex=a.sex)))})
+                           f"meta{i}": np.array(json.dumps(dict(a.meta, sex=a.sex))),
+                           f"vertices{i}": a.vertices, f"chest{i}": a.chest})
         fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
         with os.fdopen(fd, "wb") as fh:
             np.savez(fh, **arrays)

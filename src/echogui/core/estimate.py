@@ -23,7 +23,7 @@ from echogui.core.probe_pose import ProbePose, ProbePoseParams, probe_pose
 from echogui.core.registration import RegistrationParams, RegistrationResult, register
 
 TEMPLATE_CHOICES = ("male", "female", "auto")
-METHODS = ("paper", "ours", "template", "atlas")
+METHODS = ("paper", "ours", "multiatlas", "template", "atlas")
 
 
 @dataclass(frozen=True)
@@ -94,7 +94,7 @@ def estimate(points: np.ndarray, params: EstimateParams = EstimateParams(),
         if params.method not in METHODS:
             raise InputError(f"method must be one of {', '.join(repr(m) for m in METHODS)}, not {params.method!r}")
         reg_params = replace(reg_params, method=params.method)
-    if reg_params.method == "ours":
+    if reg_params.method in ("ours", "multiatlas"):
         # The atlases do not depend on the scan: build them on the second core meanwhile.
         from echogui.core.atlas import prefetch
         from echogui.core.registration import multistart_params

@@ -1,6 +1,6 @@
 """Template registration: where does the template's probe point p_T land on this body?
 
-Four methods, chosen by ``RegistrationParams.method``:
+Five methods, chosen by ``RegistrationParams.method``:
 
 ``'paper'`` — II-C exactly. For each template (male, female, or both for ``auto``) and each
 scale variant 1.0, 1.1, 0.9 about the template centroid: normals + FPFH, FGR
@@ -16,7 +16,15 @@ a chest crop and the scan covers the whole front of the trunk, so this is the di
 which "≥ 0.9" means "the template lies on this body"; scan -> template would be capped by
 the scan's extra coverage (abdomen, sides, arms' remnants) and never reach 0.9.
 
-``'ours'`` (the default) — multi-start multi-atlas, ``core/atlas.py register_multistart``:
+``'ours'`` (the default) — ``'multiatlas'`` below, then the statistical shape model
+(``core/shape_model.py``): a principal-component model of the phantoms' chest vertices and
+PMIs (every phantom is the same hm08 mesh) fitted to the scan from the best atlas's pose and
+shape; its PMI replaces the fused atlas point (a failed fit, or one more than
+``max_shift_m`` from the atlas point, leaves that point; ``info['shape_model']`` says which
+and why). It reaches bodies no single atlas resembles (a muscular male: 12 mm instead of
+18-21 mm) and halves the mean error (benchmarks/accuracy.py).
+
+``'multiatlas'`` — multi-start multi-atlas, ``core/atlas.py register_multistart``:
 every shipped phantom and both templates are annotated chest atlases; each is placed on the
 scan in the patient frame at 3 offsets along the head axis, each start refined by a coarse
 robust ICP and ranked by a two-sided truncated cost (flipped/mirrored or implausibly scaled
@@ -53,11 +61,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from echogui.core.geometry import parse_axis
+from echogui.core.shape_model import ShapeModelParams
 
 
 @dataclass(frozen=True)
 class RegistrationParams:
-    method: str = "ours"                 # 'paper' | 'ours' (multi-start atlas) | 'template' | 'atlas'
+    method: str = "ours"                 # 'paper' | 'ours' | 'multiatlas' | 'template' | 'atlas'
     voxel_m: float = 0.005               # template and scan downsampling for features / ICP
     fpfh_radius_m: float = 0.025
     normal_radius_m: float = 0.015
@@ -114,6 +123,10 @@ class RegistrationParams:
     ms_templates_as_atlases: bool = True  # the male/female templates join the phantoms as members
     ms_refine_coarse: bool = True         # fine ICP + affine on the 1 cm copy: same accuracy, 3x less time
     ms_fine_iterations: int = 30
+    # 'ours' ends with the statistical shape model (core/shape_model.py) fitted from the
+    # multi-atlas result; 'multiatlas' is 'ours' without it
+    shape_model: bool = True
+    shape_model_params: ShapeModelParams = field(default_factory=ShapeModelParams)
 
 
 @dataclass
@@ -241,7 +254,8 @@ def register(points, normals, template, params: RegistrationParams = Registratio
     scan = _with_normals(points, params, anterior)
     scan_pts = np.asarray(scan.points)
     tree = cKDTree(scan_pts)
-    ctx = dict(scan=scan, scan_pts=scan_pts, tree=tree, head=head, anterior=anterior, fpfh=None)
+    ctx = dict(scan=scan, scan_pts=scan_pts, tree=tree, head=head, anterior=anterior, fpfh=None,
+               points=points, normals=normals)
     import open3d as o3d
 
     results = []
@@ -250,7 +264,7 @@ def register(points, normals, template, params: RegistrationParams = Registratio
     # bits from run to run, and the scale loop can then branch differently.
     o3d.utility.set_max_threads(1)
     try:
-        if params.method == "ours":
+        if params.method in ("ours", "multiatlas"):
             best = _register_multistart(template, cands, ctx, params)
             if best is not None:
                 return best
@@ -304,7 +318,60 @@ def _register_multistart(template, cands, ctx, params):
         return None
     if params.ms_templates_as_atlases:  # the templates are annotated bodies too
         atlases = {**atlases, **{f"template:{n}": template_atlas(n, t) for n, t in cands.items()}}
-    return register_multistart(ctx, params, mp, atlases)
+    r = register_multistart(ctx, params, mp, atlases)
+    if r is None or params.method == "multiatlas":
+        if r is not None:
+            r.method = "multiatlas"
+        return r
+    if params.shape_model:
+        _shape_model_point(r, atlases, mp, ctx, params)
+    return r
+
+
+def _shape_model_point(r, atlases, mp, ctx, params):
+    """'ours' last step: the shape model over the same members (leave-one-out and sex as the
+    atlases), fitted from the best atlas's pose and its own coefficients, replaces the fused
+    atlas point. Any failure, or a point implausibly far from the atlases' (``max_shift_m``),
+    leaves the multi-atlas point in place with the reason in ``info['shape_model']``."""
+    import time
+
+    from echogui.core import shape_model as sm
+
+    t0 = time.perf_counter()
+    sp = params.shape_model_params
+    members = {n: a for n, a in atlases.items() if n not in set(mp.exclude)
+               and (not mp.sexes or a.sex in mp.sexes)}
+    info = {"used": False, "multiatlas_point_B": r.template_point_B}
+    model = sm.build(members, sp)
+    if model is None:
+        info["reason"] = f"fewer than {sp.min_members} bodies with a mesh"
+    else:
+        info["members"] = list(model.members)
+        best = r.info.get("best_atlas", "")
+        # the templates are the *_average bodies' chests: start from that body's shape
+        body = best.split(":", 1)[1] + "_average" if best.startswith("template:") else best
+        b0 = model.coefficients.get(body)
+        pts, nrm = ctx["points"], ctx["normals"]
+        tree = None
+        if nrm is None or len(nrm) != len(pts):
+            pts, nrm, tree = ctx["scan_pts"], np.asarray(ctx["scan"].normals), ctx["tree"]
+        try:
+            f = sm.fit(model, pts, nrm, r.T_B_template, b0, sp, tree=tree)
+        except sm.FitError as exc:
+            info["reason"] = str(exc)
+        else:
+            shift = float(np.linalg.norm(f.point_B - r.template_point_B))
+            info.update(start=body, coefficients=f.coefficients, n_pairs=f.n_pairs, rms_m=f.rms_m,
+                        shift_m=shift, T_B_P=f.T_B_P)
+            if shift > sp.max_shift_m:
+                info["reason"] = (f"the model's point is {shift * 1000:.0f} mm from the atlases' "
+                                  f"(> {sp.max_shift_m * 1000:.0f}): kept the atlases'")
+            else:
+                info["used"] = True
+                r.template_point_B = f.point_B
+    info["elapsed_s"] = time.perf_counter() - t0
+    r.info["shape_model"] = info
+    r.info.setdefault("timings_s", {})["shape_model_s"] = info["elapsed_s"]
 
 
 def _pick(results):

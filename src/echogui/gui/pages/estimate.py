@@ -195,6 +195,9 @@ class EstimatePage(Page):
         lines = [f"<b>Template {pose.get('template')}</b>, scale {_num(pose.get('scale'), 2)}, "
                  f"fitness {_num(pose.get('fitness'), 3)}, inlier RMSE {_num(1000 * pose.get('inlier_rmse_m', np.nan), 2)} mm, "
                  f"converged {pose.get('converged')}, total {_num(pose.get('elapsed_s'), 2)} s"]
+        how = method_text(pose)
+        if how:
+            lines.append(how)
         timings = getattr(r, "timings", None) if r is not None else None
         if timings:
             # the stages, not every sub-step and CPU counter (those are in the session's pose.json)
@@ -232,6 +235,24 @@ class EstimatePage(Page):
     def _toggle(self, layer: str, on: bool) -> None:
         if self.viewport is not None:
             self.viewport.set_visible(layer, on)
+
+
+def method_text(pose: dict) -> str:
+    """How the point was found, in one line: the method, the best atlas, and whether the
+    shape model moved it (and if not, why). Empty for methods without atlases."""
+    info = pose.get("registration_info") or {}
+    method = pose.get("method") or ""
+    if not isinstance(info, dict) or "best_atlas" not in info:
+        return f"Method {method}" if method else ""
+    text = f"Method {method}: best atlas {info['best_atlas']}"
+    sm = info.get("shape_model")
+    if isinstance(sm, dict):
+        if sm.get("used"):
+            text += (f"; shape model fitted ({_num(1000 * sm.get('rms_m', np.nan), 1)} mm off the scan), "
+                     f"point moved {_num(1000 * sm.get('shift_m', np.nan), 1)} mm from the atlases'")
+        else:
+            text += f"; shape model not used: {sm.get('reason', '?')}"
+    return text
 
 
 def _num(v, digits: int) -> str:
