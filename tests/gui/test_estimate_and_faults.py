@@ -32,6 +32,7 @@ def test_reprocess_offline_with_changed_parameters(window, qtbot, tmp_path):
     assert info["atlas_excluded"] == ["male_stocky"] and "male_stocky" not in info["atlas_costs_m"]
     assert "male_stocky" not in info["shape_model"].get("members", [])
     assert "best atlas" in page.results.text() and "shape model" in page.results.text()
+    assert window.viewport.has_layer("shape_model") == bool(info["shape_model"]["used"])
     assert (s.path / "clean.ply").is_file()
     for layer in ("preprocessed", "aligned_template", "probe"):
         assert window.viewport.has_layer(layer), layer

@@ -151,6 +151,9 @@ def test_bedside_flow_to_the_precontact_pose(window, qtbot):
     assert c.session.has("pose")
     for layer in ("preprocessed", "aligned_template", "probe"):
         assert v.has_layer(layer), layer
+    # the default method ends with the chest shape model, shown as its own layer
+    assert c.pose["registration_info"]["shape_model"]["used"], c.pose["registration_info"]["shape_model"]
+    assert v.has_layer("shape_model") and "shape model fitted" in est.results.text()
 
     # Review & move: a deliberate confirmation, progress, STOP halts it, then again to arrival
     assert wz.next() and wz.current_step == "review"

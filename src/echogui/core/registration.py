@@ -362,7 +362,7 @@ def _shape_model_point(r, atlases, mp, ctx, params):
         else:
             shift = float(np.linalg.norm(f.point_B - r.template_point_B))
             info.update(start=body, coefficients=f.coefficients, n_pairs=f.n_pairs, rms_m=f.rms_m,
-                        shift_m=shift, T_B_P=f.T_B_P)
+                        shift_m=shift, T_B_P=f.T_B_P, vertices_B=f.vertices_B)
             if shift > sp.max_shift_m:
                 info["reason"] = (f"the model's point is {shift * 1000:.0f} mm from the atlases' "
                                   f"(> {sp.max_shift_m * 1000:.0f}): kept the atlases'")

@@ -55,6 +55,7 @@ COLOURS = {
     "raw": "#5c7cfa",
     "preprocessed": "#12b886",
     "aligned_template": "#f76707",
+    "shape_model": "#7048e8",
     "probe_point": "#e03131",
     "probe_normal": "#e03131",
     "marker": "#be4bdb",

@@ -24,15 +24,15 @@ from echogui.gui.pages.base import Page, wrapped_label
 MODULES = {"estimate": "echogui.core.estimate"}
 AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
 LAYERS = (("raw", "raw cloud"), ("preprocessed", "preprocessed"), ("aligned_template", "aligned template"),
-          ("probe", "p_S, normal and probe frame"))
+          ("shape_model", "fitted shape model"), ("probe", "p_S, normal and probe frame"))
 
 
 class EstimatePage(Page):
     step = "estimate"
     title = "Estimate"
     help_text = ("Preprocess the raw cloud (voxel, outlier removal, clustering, Poisson trim), register the "
-                 "chest templates over scales, and take p_S with its normal. Runs in the background; "
-                 "each stage can be shown in the 3D view.")
+                 "annotated chest atlases, fit the chest shape model, and take p_S with its normal. Runs in "
+                 "the background; each stage can be shown in the 3D view.")
 
     def __init__(self, controller, viewport=None, parent=None):
         super().__init__(controller, viewport, parent)
@@ -222,6 +222,11 @@ class EstimatePage(Page):
             aligned = getattr(getattr(r, "registration", None), "aligned_points", None)
             if aligned is not None:
                 v.set_points("aligned_template", aligned, point_size=2)
+            sm = (getattr(getattr(r, "registration", None), "info", None) or {}).get("shape_model") or {}
+            if sm.get("used") and sm.get("vertices_B") is not None:
+                v.set_points("shape_model", sm["vertices_B"], point_size=6)  # ~300 hm08 chest vertices
+            else:
+                v.clear_layer("shape_model")
         elif c.clean_points is not None:
             v.set_points("preprocessed", c.clean_points, point_size=2)
         pose = c.pose
