@@ -1,6 +1,6 @@
 """Wall time of `echogui estimate` on a ~25,000-point two-sweep cloud, start-up included.
 
-    .venv/bin/python benchmarks/estimate_speed.py [--runs 7] [--method ours|paper|atlas] [--template auto]
+    .venv/bin/python benchmarks/estimate_speed.py [--runs 7] [--method ours|multiatlas|paper|atlas] [--template auto]
 
 Simulates one capture (male_muscular, echogui.devices.sim.capture), reconstructs it with the
 true extrinsics, writes RAW.ply, then runs the real command line `echogui estimate` as a
@@ -11,10 +11,15 @@ average is printed beside it), so each run's CPU time (user + system of the chil
 getrusage) and each stage's process CPU time are printed too: on an idle machine wall ≈ CPU
 less what runs on the second core, and CPU is what the code controls.
 
-The default method ('ours', multi-atlas) uses the second core twice: the atlas clouds are
+The default method ('ours', multi-atlas then the chest shape model) uses the second core twice: the atlas clouds are
 built on a background thread while the scan is preprocessed (and read from a cache file,
 core/atlas.py `cache_dir()`, after the first run), and the per-atlas fits run on two
 threads. The first of the runs may therefore build the cache; the median is unaffected.
+
+Figures (2026-12-16, with the shape model, load 0.7): median wall 1.61 s (1.53-1.75),
+median CPU 2.37 s; start-up 0.41 s, preprocessing 0.52 s, registration 0.33 s (starts 0.10,
+refinement 0.07, shape model 0.14), probe pose 0.003 s; with no atlas cache (built in the
+run) 1.82-1.89 s; `--method multiatlas` 1.54 s. Earlier figures (multi-atlas only):
 
 Figures (2026-12-16, 22,865 points, 2 cores shared with other jobs): at load 1.5-2.0,
 median wall 1.83 s (1.60-2.21), median CPU 1.91 s; under load 3-5 the median rose to
