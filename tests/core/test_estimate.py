@@ -80,8 +80,9 @@ def test_method_shortcut_selects_the_paper_method():
 
 
 def test_default_method_on_a_held_out_phantom():
-    """The default `estimate` ('ours', multi-atlas) on a simulated MakeHuman body, leave-one-out:
-    the subject's own phantom is excluded from the atlas."""
+    """The default `estimate` ('ours': multi-atlas, then the shape model) on a simulated
+    MakeHuman body, leave-one-out: the subject's own phantom is in neither the atlases nor
+    the shape model."""
     from echogui.core.reconstruction import reconstruct
     from echogui.core.registration import RegistrationParams
     from echogui.devices.sim.capture import SimOptions, simulate_sweeps
@@ -95,10 +96,13 @@ def test_default_method_on_a_held_out_phantom():
     pose = res.pose
     assert pose["method"] == "ours" and pose["converged"], pose["reason"]
     assert "female_muscular" not in pose["registration_info"]["atlas_costs_m"]
+    sm = pose["registration_info"]["shape_model"]
+    assert sm["used"] and "female_muscular" not in sm["members"], sm
     p, n, gt = np.asarray(pose["probe_point_m"]), np.asarray(pose["probe_normal"]), np.asarray(truth["pmi_B"])
     d = gt - p
-    assert np.linalg.norm(d - (d @ n) * n) < 0.012  # benchmark: 1-6 mm on this body
-    for k in ("registration.atlases_s", "registration.starts_s", "registration.refine_s"):
+    assert np.linalg.norm(d - (d @ n) * n) < 0.010  # benchmark: 3.8-6.1 mm on this body
+    for k in ("registration.atlases_s", "registration.starts_s", "registration.refine_s",
+              "registration.shape_model_s"):
         assert pose["timings_s"][k] >= 0
 
 
