@@ -31,6 +31,8 @@ Figures (2026-12-16, 11 phantoms x 3 trials, `--methods paper,ours,multiatlas,te
     set 1: ours 4.6 / 13.8 / 1.6 mm / 100 %   multiatlas 8.2 / 22.9 / 1.6 mm / 100 %
     set 2: ours 5.2 / 16.0 / 1.3 mm / 100 %   multiatlas 8.6 / 22.1 / 1.4 mm / 100 %
     set 3: ours 4.6 / 15.1 / 1.4 mm / 100 %   multiatlas 8.5 / 17.7 / 1.8 mm / 100 %
+    paper, the same sets (`--methods paper`): 24.8 / 181 / 26.0 mm / 76 %, 33.5 / 247 / 22.2 mm /
+    85 %, 26.6 / 120 / 8.2 mm / 76 %
   (mean / worst / within-subject SD / converged). The worst subject is male_muscular for
   both (ours 11.6-14.9 mm mean, multiatlas 17.6-21.2): no shipped body has both its sex and
   its build, so every atlas point floats 12-27 mm above its PMI (which lies under the
