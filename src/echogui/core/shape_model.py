@@ -124,18 +124,35 @@ def _rotation(omega) -> np.ndarray:
     return Rotation.from_rotvec(omega).as_matrix()
 
 
-def _rows(Y, q, n, c, MR):
-    """Point-to-plane residuals n·(Y - q) and their Jacobian in (ω, τ, b) for pairs (Y_j, q_j)."""
-    r = np.einsum("ij,ij->i", n, Y - q)
-    J = np.hstack([np.cross(Y - c, n), n, np.einsum("kmi,mi->mk", MR, n)])
-    return r, J
+def _skew(a) -> np.ndarray:
+    """[a]_x for each row of a (m, 3) -> (m, 3, 3)."""
+    S = np.zeros(a.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -a[..., 2], a[..., 1], -a[..., 0]
+    return S - np.swapaxes(S, -1, -2)
+
+
+def _accumulate(v, n, r, w, m):
+    """Per model vertex: N_v = Σ w n nᵀ and h_v = Σ w r n over the pairs (vertex v_i, scan
+    normal n_i, residual r_i, weight w_i). Every pair of a vertex shares that vertex's
+    Jacobian block, so the normal equations need only these sums (not a row per pair)."""
+    N = np.empty((m, 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            N[:, a, b] = N[:, b, a] = np.bincount(v, w * n[:, a] * n[:, b], minlength=m)
+    h = np.stack([np.bincount(v, w * r * n[:, a], minlength=m) for a in range(3)], axis=1)
+    return N, h
 
 
 def fit(model: ShapeModel, points, normals, T0, b0=None, params: ShapeModelParams = ShapeModelParams(),
         tree: cKDTree | None = None) -> ShapeFit:
     """Fit the model to the scan (points, outward unit normals in {B}) from the pose ``T0``
     ({P} -> {B}; a similarity is accepted, its scale is taken out about the chest centre)
-    and coefficients ``b0`` (None: the mean body)."""
+    and coefficients ``b0`` (None: the mean body).
+
+    Each pair's residual is n·(Y_v - q) for a model vertex v and a scan point q with the
+    scan's normal n; d Y_v = ω × (Y_v - c) + τ + R U_v db, so a pair's Jacobian row is
+    nᵀ G_v with G_v = [-[Y_v - c]_x | I | R U_v] (3 x (6 + K)), and the Gauss-Newton system
+    is Σ_v G_vᵀ N_v G_v, Σ_v G_vᵀ h_v (``_accumulate``) plus the prior."""
     t_start = time.perf_counter()
     pts = np.asarray(points, float)
     nrm = np.asarray(normals, float)
@@ -147,35 +164,45 @@ def fit(model: ShapeModel, points, normals, T0, b0=None, params: ShapeModelParam
     # the pose without its scale, keeping the chest centre where the similarity put it
     t = s0 * Rm @ cc + T0[:3, 3] - Rm @ cc
     K = len(model.sd)
+    m = len(model.mean)
     b = np.zeros(K) if b0 is None else np.asarray(b0, float).copy()
-    # only scan points near the starting chest can ever pair (the fit moves it ~1 cm): the
-    # scan -> model search over the rest of the trunk would be half the fit's time
-    reach = params.distance_start_m + params.max_shift_m
-    near = np.isfinite(cKDTree(model.shape(b) @ Rm.T + t).query(pts, distance_upper_bound=reach)[0])
-    pts_s, nrm_s = pts[near], nrm[near]
     prior = params.prior_weight / model.sd ** 2
     w_r = 1.0 / params.noise_m ** 2
     n_pairs = 0
+    # Only scan points near the chest can pair: searching the rest of the trunk for its
+    # nearest model vertex would be most of the fit's time. The subset is taken within
+    # `margin` beyond the pair cut-off of the chest as it was then, and taken again whenever
+    # a vertex has since moved farther than `margin` (so it never loses a pair).
+    margin = 0.02
+    Y_near = None
     for it in range(params.iterations):
         cap = params.distance_start_m + (params.distance_end_m - params.distance_start_m) * it / max(
             params.iterations - 1, 1)
         Y = model.shape(b) @ Rm.T + t
+        if Y_near is None or np.max(np.linalg.norm(Y - Y_near, axis=1)) > margin:
+            Y_near = Y
+            near = np.isfinite(cKDTree(Y).query(pts, distance_upper_bound=params.distance_start_m + margin)[0])
+            pts_s, nrm_s = pts[near], nrm[near]
         c = Y.mean(axis=0)
-        MR = np.einsum("kmj,ij->kmi", model.modes, Rm)  # d Y / d b
-        res, jac = [], []
-        d, j = tree.query(Y, distance_upper_bound=cap)            # model -> scan
-        ok = np.isfinite(d)
-        r1, J1 = _rows(Y[ok], pts[j[ok]], nrm[j[ok]], c, MR[:, ok])
-        d, j = cKDTree(Y).query(pts_s, distance_upper_bound=cap)   # scan -> model
-        ok2 = np.isfinite(d)
-        r2, J2 = _rows(Y[j[ok2]], pts_s[ok2], nrm_s[ok2], c, MR[:, j[ok2]])
-        r, J = np.concatenate([r1, r2]), np.vstack([J1, J2])
-        n_pairs = len(r)
+        d1, q1 = tree.query(Y, distance_upper_bound=cap)             # model -> scan
+        v1 = np.flatnonzero(np.isfinite(d1))
+        q1 = q1[v1]
+        d2, v2 = cKDTree(Y).query(pts_s, distance_upper_bound=cap)   # scan -> model
+        q2 = np.flatnonzero(np.isfinite(d2))
+        v = np.concatenate([v1, v2[q2]])
+        q = np.concatenate([pts[q1], pts_s[q2]])
+        n = np.concatenate([nrm[q1], nrm_s[q2]])
+        n_pairs = len(v)
         if n_pairs < params.min_pairs:
             raise FitError(f"only {n_pairs} model/scan pairs within {cap * 1000:.0f} mm")
+        r = np.einsum("ij,ij->i", n, Y[v] - q)
         w = w_r / (1.0 + (r / params.kernel_m) ** 2)
-        A = (J * w[:, None]).T @ J
-        g = (J * w[:, None]).T @ r
+        N, h = _accumulate(v, n, r, w, m)
+        G = np.concatenate([-_skew(Y - c), np.broadcast_to(np.eye(3), (m, 3, 3)),
+                            np.einsum("kmj,ij->mik", model.modes, Rm)], axis=2)   # (m, 3, 6 + K)
+        Gf = G.reshape(3 * m, -1)
+        A = Gf.T @ (N @ G).reshape(3 * m, -1)
+        g = Gf.T @ h.reshape(-1)
         A[6:, 6:] += np.diag(prior)
         g[6:] += prior * b
         try:
