@@ -16,10 +16,13 @@ built on a background thread while the scan is preprocessed (and read from a cac
 core/atlas.py `cache_dir()`, after the first run), and the per-atlas fits run on two
 threads. The first of the runs may therefore build the cache; the median is unaffected.
 
-Figures (2026-12-16, with the shape model, load 0.7): median wall 1.61 s (1.53-1.75),
-median CPU 2.37 s; start-up 0.41 s, preprocessing 0.52 s, registration 0.33 s (starts 0.10,
-refinement 0.07, shape model 0.14), probe pose 0.003 s; with no atlas cache (built in the
-run) 1.82-1.89 s; `--method multiatlas` 1.54 s. Earlier figures (multi-atlas only):
+Figures (2026-12-16, with the shape model, 9 runs at load 1.5): median wall 1.60 s
+(1.55-1.69), median CPU 2.23 s; start-up 0.43 s, preprocessing 0.54 s (Poisson 0.35),
+registration 0.29 s (starts 0.12, refinement 0.06, shape model 0.08), probe pose 0.003 s;
+`--method multiatlas` 1.52 s in the same minutes. With no atlas cache (built in the run)
+1.82-1.89 s. On this shared VM the same code measured 1.86-1.93 s median in other quarter
+hours (multiatlas 1.61 s then): the load average does not show all of the host's load.
+Earlier figures (multi-atlas only):
 
 Figures (2026-12-16, 22,865 points, 2 cores shared with other jobs): at load 1.5-2.0,
 median wall 1.83 s (1.60-2.21), median CPU 1.91 s; under load 3-5 the median rose to
