@@ -20,7 +20,7 @@ Figures (2026-12-16, with the shape model, 9 runs at load 1.5): median wall 1.60
 (1.55-1.69), median CPU 2.23 s; start-up 0.43 s, preprocessing 0.54 s (Poisson 0.35),
 registration 0.29 s (starts 0.12, refinement 0.06, shape model 0.08), probe pose 0.003 s;
 `--method multiatlas` 1.52 s in the same minutes. With no atlas cache (built in the run)
-1.82-1.89 s. On this shared VM the same code measured 1.86-1.93 s median in other quarter
+1.82-2.10 s (the first run after an install or a phantom change). On this shared VM the same code measured 1.86-1.93 s median in other quarter
 hours (multiatlas 1.61 s then): the load average does not show all of the host's load.
 Earlier figures (multi-atlas only):
 
