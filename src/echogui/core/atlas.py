@@ -317,6 +317,23 @@ def _refine_fit(atlas, Tc, ctx, params, coarse, fp, scales, fine, iterations=Non
                 point=R._apply(T_fit, atlas.p_T[None])[0], scale=R._similarity_scale(T_sim))
 
 
+def _fuse(fits, atlases, k, weight_sigma_m, fusion, ctx, params):
+    """The ``k`` best fits by two-sided cost, their mapped PMIs fused (weights
+    exp(-(c - c_min)² / 2σ²) on the rms cost; weighted geometric median or mean), and the
+    best atlas's cloud as aligned with its fitness. Shared by 'atlas' and the multi-start.
+    Returns (names, rms costs, weights, points, fused point, aligned, fitness, inlier rmse)."""
+    from echogui.core import registration as R
+
+    names = sorted(fits, key=lambda n: (fits[n]["cost"], n))[:k]
+    c = np.sqrt([fits[n]["cost"] for n in names])
+    w = np.exp(-((c - c.min()) ** 2) / (2 * weight_sigma_m ** 2))
+    P = np.array([fits[n]["point"] for n in names])
+    p = weighted_geometric_median(P, w) if fusion == "median" else (w / w.sum()) @ P
+    aligned = R._apply(fits[names[0]]["T_fit"], atlases[names[0]].points)
+    f, rmse = R._fitness(aligned, ctx["tree"], params.icp_distance_m)
+    return names, c, w, P, p, aligned, f, rmse
+
+
 def weighted_geometric_median(P, w, iterations=50, eps=1e-7):
     """Weiszfeld's algorithm: robust to one or two atlases that fitted somewhere else."""
     P = np.asarray(P, float)
@@ -364,14 +381,8 @@ def register_atlas(points, normals, base, params, head_axis="+y", anterior_axis=
     if not fits:
         base.info["atlas"] = {"reason": "no atlas fitted; kept the template's point"}
         return base
-    names = sorted(fits, key=lambda n: (fits[n]["cost"], n))[: ap.k]
-    c = np.sqrt([fits[n]["cost"] for n in names])
-    w = np.exp(-((c - c.min()) ** 2) / (2 * ap.weight_sigma_m ** 2))
-    P = np.array([fits[n]["point"] for n in names])
-    p = weighted_geometric_median(P, w) if ap.fusion == "median" else (w / w.sum()) @ P
+    names, c, w, P, p, aligned, f, rmse = _fuse(fits, atlases, ap.k, ap.weight_sigma_m, ap.fusion, ctx, params)
     best = fits[names[0]]
-    aligned = R._apply(best["T_fit"], atlases[names[0]].points)
-    f, rmse = R._fitness(aligned, ctx["tree"], params.icp_distance_m)
     converged = bool(f >= params.fitness_threshold)
     info = dict(base.info)
     info.update(template_point_B=base.template_point_B, atlas_used=names, atlas_weights=w.tolist(),
@@ -570,14 +581,8 @@ def register_multistart(ctx, params, mp: MultiStartParams = MultiStartParams(), 
                                     R._apply(T, atlases[n].p_T[None])[0], R._apply(T, atlases[n].points),
                                     template=_sex_template(atlases[n]), method="ours")
     tm["refine_s"] = time.perf_counter() - t0
-    used = sorted(fits, key=lambda n: (fits[n]["cost"], n))[: mp.k]
-    c = np.sqrt([fits[n]["cost"] for n in used])
-    w = np.exp(-((c - c.min()) ** 2) / (2 * mp.weight_sigma_m ** 2))
-    P = np.array([fits[n]["point"] for n in used])
-    p = weighted_geometric_median(P, w) if mp.fusion == "median" else (w / w.sum()) @ P
+    used, c, w, P, p, aligned, f, rmse = _fuse(fits, atlases, mp.k, mp.weight_sigma_m, mp.fusion, ctx, params)
     best = fits[used[0]]
-    aligned = R._apply(best["T_fit"], atlases[used[0]].points)
-    f, rmse = R._fitness(aligned, ctx["tree"], params.icp_distance_m)
     converged = bool(f >= params.fitness_threshold)
     info = dict(atlas_used=used, atlas_weights=w.tolist(), atlas_points_B=P,
                 atlas_costs_m={n: float(np.sqrt(fits[n]["cost"])) for n in fits},
