@@ -146,9 +146,13 @@ def test_disk_cache_round_trip_and_a_corrupt_file_is_rebuilt(tmp_path, monkeypat
     monkeypatch.setenv("ECHOGUI_CACHE_DIR", str(tmp_path))
     names = ["male_thin", "female_muscular"]
     built = {n: A.build_atlas(n) for n in names}
+    stale = tmp_path / "atlases-0123456789abcdef01234567.npz"  # left by an earlier version
+    stale.write_bytes(b"old")
+    (tmp_path / "other.txt").write_text("not ours")
     A._write_disk_cache(built, 0.005, None)
     files = list(tmp_path.glob("atlases-*.npz"))
     assert len(files) == 1 and files[0] == A._cache_path(names, 0.005, None)
+    assert not stale.exists() and (tmp_path / "other.txt").exists()
     back = A._read_disk_cache(names, 0.005, None)
     for n in names:
         for k in ("points", "normals", "p_T", "n_T", "vertices", "chest"):

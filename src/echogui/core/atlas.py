@@ -219,6 +219,15 @@ def _write_disk_cache(atlases, pitch_m, directory):
             os.unlink(tmp)
         except Exception:  # noqa: BLE001
             pass
+        return
+    # A new file means the others were written by other code or phantoms (an update): they
+    # would never be read again, and a bedside PC would collect one per update.
+    for old in path.parent.glob("atlases-*.npz"):
+        if old != path:
+            try:
+                old.unlink()
+            except OSError:
+                pass
 
 
 # ---------------------------------------------------------------------------------------
