@@ -160,7 +160,7 @@ def test_bedside_flow_to_the_precontact_pose(window, qtbot):
     rv = window.pages["review"]
     target_T = rv.target()
     assert devices_envelope_ok(c, target_T)
-    assert "p_S" in rv.pose_label.text()
+    assert "p_S" in rv.pose_label.text() and "shape model fitted" in rv.pose_label.text()
     rv.move_button.click()
     assert rv.confirm_box is not None and rv.confirm_box.isVisible()
     rv.confirm_button.click()

@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from echogui.gui import tasks
 from echogui.gui.pages.base import Page, wrapped_label
+from echogui.gui.pages.estimate import method_text
 
 
 def pose_text(pose: dict, T_pre: np.ndarray | None) -> str:
@@ -29,6 +30,9 @@ def pose_text(pose: dict, T_pre: np.ndarray | None) -> str:
     if T_pre is not None:
         q = 1000.0 * T_pre[:3, 3]
         rows.append(("pre-contact TCP", f"x {q[0]:.1f}  y {q[1]:.1f}  z {q[2]:.1f} mm"))
+    how = method_text(pose)
+    if how:
+        rows.append(("method", how.removeprefix("Method ")))
     rows.append(("template / scale / fitness",
                  f"{pose.get('template')} / {_fmt(pose.get('scale'), 2)} / {_fmt(pose.get('fitness'), 3)}"
                  + ("" if pose.get("converged", True) else " — <span style='color:#e03131'>NOT converged</span>")))
