@@ -530,6 +530,13 @@ def _map(fn, items, threads):
         return list(ex.map(fn, items))
 
 
+def members(atlases: dict, mp: MultiStartParams) -> dict:
+    """The atlases a fit may use: without ``mp.exclude`` (leave-one-out in benchmarks) and,
+    when ``mp.sexes`` is set, only those sexes. The shape model uses the same members."""
+    ex = set(mp.exclude)
+    return {n: a for n, a in atlases.items() if n not in ex and (not mp.sexes or a.sex in mp.sexes)}
+
+
 def register_multistart(ctx, params, mp: MultiStartParams = MultiStartParams(), atlases: dict | None = None):
     """'ours': every atlas from several patient-frame starts, the best fits fused.
 
@@ -541,9 +548,7 @@ def register_multistart(ctx, params, mp: MultiStartParams = MultiStartParams(), 
     t0 = time.perf_counter()
     if atlases is None:
         atlases = prepare(params, mp)  # waits for a running prefetch (the cache lock)
-    atlases = {n: a for n, a in atlases.items() if n not in set(mp.exclude)}  # leave-one-out in benchmarks
-    if mp.sexes:
-        atlases = {n: a for n, a in atlases.items() if a.sex in mp.sexes}
+    atlases = members(atlases, mp)
     if not atlases:
         return None
     if "scan_start" not in ctx:
@@ -618,7 +623,8 @@ def template_atlas(name, tpl) -> Atlas:
             a = Atlas(name=f"template:{name}", points=pts,
                       normals=np.asarray(getattr(tpl, "normals", np.zeros_like(pts)), float),
                       p_T=np.asarray(tpl.p_T, float), n_T=np.asarray(tpl.n_T, float), sex=sex,
-                      meta={"n_points": len(pts), "template": True})
+                      meta={"n_points": len(pts), "template": True,
+                            "source_phantoms": list(getattr(tpl, "source_phantoms", None) or [])})
             hit = _CACHE[key] = (tpl, a)
     return hit[1]
 

@@ -125,7 +125,6 @@ class RegistrationParams:
     ms_fine_iterations: int = 30
     # 'ours' ends with the statistical shape model (core/shape_model.py) fitted from the
     # multi-atlas result; 'multiatlas' is 'ours' without it
-    shape_model: bool = True
     shape_model_params: ShapeModelParams = field(default_factory=ShapeModelParams)
 
 
@@ -319,12 +318,11 @@ def _register_multistart(template, cands, ctx, params):
     if params.ms_templates_as_atlases:  # the templates are annotated bodies too
         atlases = {**atlases, **{f"template:{n}": template_atlas(n, t) for n, t in cands.items()}}
     r = register_multistart(ctx, params, mp, atlases)
-    if r is None or params.method == "multiatlas":
-        if r is not None:
+    if r is not None:
+        if params.method == "multiatlas":
             r.method = "multiatlas"
-        return r
-    if params.shape_model:
-        _shape_model_point(r, atlases, mp, ctx, params)
+        else:
+            _shape_model_point(r, atlases, mp, ctx, params)
     return r
 
 
@@ -336,21 +334,22 @@ def _shape_model_point(r, atlases, mp, ctx, params):
     import time
 
     from echogui.core import shape_model as sm
+    from echogui.core.atlas import members
 
     t0 = time.perf_counter()
     sp = params.shape_model_params
-    members = {n: a for n, a in atlases.items() if n not in set(mp.exclude)
-               and (not mp.sexes or a.sex in mp.sexes)}
     info = {"used": False, "multiatlas_point_B": r.template_point_B}
-    model = sm.build(members, sp)
+    model = sm.build(members(atlases, mp), sp)
     if model is None:
         info["reason"] = f"fewer than {sp.min_members} bodies with a mesh"
+    elif "best_atlas" not in r.info:
+        info["reason"] = "no atlas fit to start from"
     else:
         info["members"] = list(model.members)
-        best = r.info.get("best_atlas", "")
-        # the templates are the *_average bodies' chests: start from that body's shape
-        body = best.split(":", 1)[1] + "_average" if best.startswith("template:") else best
-        b0 = model.coefficients.get(body)
+        best = atlases[r.info["best_atlas"]]
+        # a template starts from the shape of the body it was cut from (its source phantom)
+        body = (best.meta.get("source_phantoms") or [best.name])[0] if best.meta.get("template") else best.name
+        b0 = model.coefficients.get(body)  # None (the mean body) for a body outside the model
         pts, nrm = ctx["points"], ctx["normals"]
         tree = None
         if nrm is None or len(nrm) != len(pts):
