@@ -4,7 +4,7 @@
     python tools/make_phantoms.py                    # regenerate everything in the checkout
     python tools/make_phantoms.py --only male_heavy  # one body (and its template, if any)
     python tools/make_phantoms.py --out OUT_DIR      # write elsewhere (same layout)
-    python tools/make_phantoms.py --check            # regenerate in a temp dir, compare bytes
+    python tools/make_phantoms.py --check            # regenerate in a temp dir, compare the data
     python tools/make_phantoms.py --contact-sheet    # also render docs/phantoms_contact_sheet.png
 
 A development tool: the app only reads its output (src/echogui/core/phantoms.py). It needs
@@ -16,7 +16,6 @@ Exit status: 0 done, 1 a body failed its anatomy checks or --check found a diffe
 from __future__ import annotations
 
 import argparse
-import filecmp
 import sys
 import tempfile
 import time
@@ -199,8 +198,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.check:
         with tempfile.TemporaryDirectory() as tmp:
             _, problems = generate(Path(tmp), args.only)
-            differ = [str(r) for r in shipped_files(Path(tmp), args.only)
-                      if not (args.out / r).is_file() or not filecmp.cmp(Path(tmp) / r, args.out / r, shallow=False)]
+            differ = [f"{r} ({d})" for r in shipped_files(Path(tmp), args.only)
+                      if (d := outputs.difference(Path(tmp) / r, args.out / r))]
         for p in problems:
             print(p, file=sys.stderr)
         if differ:

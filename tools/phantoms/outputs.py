@@ -61,6 +61,76 @@ def write_json(path: Path, obj: dict) -> None:
     path.write_text(json.dumps(_clean(obj), indent=2) + "\n", encoding="utf-8")
 
 
+# --- comparing a regeneration with the shipped files ------------------------------------
+# The files are rebuilt from float arithmetic that differs in the last bits between CPUs
+# (Open3D's ray casting dispatches on the instruction set: on a machine without AVX-512,
+# 473 of 4,067 template normals came out one float32 ulp, 6e-8, apart). Bytes and the
+# sha256 recorded beside them therefore differ between machines; the data must not.
+POSITION_TOL_M = 1.5 * QUANTUM_M   # one quantisation step either way
+NORMAL_TOL = 1e-6
+JSON_TOL = 1e-5                    # JSON floats are rounded to 1e-6; PMIs come from ray casts
+
+
+def _read_ply(path: Path) -> tuple[list[str], np.ndarray, np.ndarray | None]:
+    """(header lines, vertex table (N, k) float32, faces (M, 3) or None) of a file written above."""
+    data = path.read_bytes()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    header = data[:end].decode("ascii").splitlines()
+    n_v = next(int(h.split()[2]) for h in header if h.startswith("element vertex"))
+    k = sum(1 for h in header if h.startswith("property float"))
+    n_f = next((int(h.split()[2]) for h in header if h.startswith("element face")), None)
+    vert = np.frombuffer(data, dtype="<f4", count=n_v * k, offset=end).reshape(n_v, k)
+    faces = None
+    if n_f is not None:
+        rec = np.frombuffer(data, dtype=[("n", "u1"), ("i", "<i4", (3,))], count=n_f, offset=end + vert.nbytes)
+        faces = rec["i"]
+    return header, vert, faces
+
+
+def _json_difference(a, b, where: str) -> str | None:
+    if isinstance(a, dict) and isinstance(b, dict):
+        if a.keys() != b.keys():
+            return f"{where}: keys {sorted(set(a) ^ set(b))} differ"
+        for k in a:
+            if k.endswith("_sha256") and k != "wheel_sha256":
+                continue   # hashes of the PLY beside it: compared as data, not as bytes
+            d = _json_difference(a[k], b[k], f"{where}.{k}")
+            if d:
+                return d
+        return None
+    if isinstance(a, list) and isinstance(b, list):
+        if len(a) != len(b):
+            return f"{where}: {len(a)} items vs {len(b)}"
+        return next((d for i, (x, y) in enumerate(zip(a, b)) if (d := _json_difference(x, y, f"{where}[{i}]"))),
+                    None)
+    if isinstance(a, float) or isinstance(b, float):
+        if isinstance(a, (int, float)) and isinstance(b, (int, float)) and abs(a - b) <= JSON_TOL:
+            return None
+        return f"{where}: {a!r} vs {b!r}"
+    return None if a == b else f"{where}: {a!r} vs {b!r}"
+
+
+def difference(regenerated: Path, shipped: Path) -> str | None:
+    """None when `regenerated` holds the same data as `shipped` within the tolerances above
+    (the same header, face indices and integers exactly; floats to a tolerance), else what
+    differs. JSON files: every key but the PLY hashes."""
+    if not shipped.is_file():
+        return "not shipped"
+    if regenerated.suffix == ".json":
+        return _json_difference(json.loads(regenerated.read_text()), json.loads(shipped.read_text()), "")
+    ha, va, fa = _read_ply(regenerated)
+    hb, vb, fb = _read_ply(shipped)
+    if ha != hb:
+        return "PLY headers differ"
+    if (fa is None) != (fb is None) or (fa is not None and not np.array_equal(fa, fb)):
+        return "faces differ"
+    dp = float(np.abs(va[:, :3].astype(np.float64) - vb[:, :3]).max(initial=0.0))
+    dn = float(np.abs(va[:, 3:].astype(np.float64) - vb[:, 3:]).max(initial=0.0))
+    if dp > POSITION_TOL_M or dn > NORMAL_TOL:
+        return f"positions differ by up to {dp:.2g} m, normals by {dn:.2g}"
+    return None
+
+
 # --- bed and board -----------------------------------------------------------------------
 def rounded_box(size: tuple[float, float, float], radius: float, step: float) -> tuple[np.ndarray, np.ndarray]:
     """A box centred on the origin whose edges and corners are rounded with `radius`."""
