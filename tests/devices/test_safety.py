@@ -165,3 +165,74 @@ def test_property_no_joint_command_outside_the_envelope_reaches_the_driver(dq, v
         P = kin.fk_batch(Q, kin.tcp_transform())[:, :3, 3]
         assert independent_inside(P).all()
         assert m.speed <= CFG.max_joint_speed_rad_s
+
+
+# ---------------------------------------------------------------- the gate's own inputs
+def _no_sampling(monkeypatch):
+    """Fail if the gate samples a path: bad inputs must be refused before any sampling."""
+    def refuse(self, s):
+        raise AssertionError("the gate sampled the path of a motion it should have refused first")
+    monkeypatch.setattr(LinearPath, "poses", refuse)
+
+
+SHEAR = np.array([[1.0, 0.1, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+MIRROR = np.diag([1.0, 1.0, -1.0])
+
+
+@pytest.mark.parametrize("T", [
+    _T(0.1, 0.45, 0.45, SHEAR @ DOWN),                     # sheared rotation
+    _T(0.1, 0.45, 0.45, 1.01 * DOWN),                      # scaled rotation
+    _T(0.1, 0.45, 0.45, DOWN @ MIRROR),                    # a reflection: orthonormal, det -1
+    np.vstack([_T(0.1, 0.45, 0.45)[:3], [0.5, 0.0, 0.0, 7.0]]),  # not a homogeneous transform
+    _T(0.1, 0.45, np.nan), _T(0.1, 0.45, np.inf), np.eye(3), "pose", None, [[1, 2], [3]],
+], ids=["shear", "scale", "reflection", "bottom-row", "nan", "inf", "3x3", "string", "none", "ragged"])
+def test_a_pose_that_is_not_a_rigid_transform_is_refused_before_anything_is_sampled(T, monkeypatch):
+    _no_sampling(monkeypatch)
+    assert not ENV.check_pose(T).ok
+    with pytest.raises(SafetyViolation):
+        ENV.approve_linear(T_START, T, 0.1, 1.0, q_from=Q_START)
+    with pytest.raises(SafetyViolation):
+        ENV.approve_linear(T, T_START, 0.1, 1.0)
+
+
+@pytest.mark.parametrize("target", [_T(1e6, 0.45, 0.45), _T(0.1, -1e9, 0.45), _T(0.1, 0.45, 1e300)])
+def test_a_target_far_outside_the_box_is_refused_without_sampling_its_path(target, monkeypatch):
+    _no_sampling(monkeypatch)
+    with pytest.raises(SafetyViolation, match="workspace box"):
+        ENV.approve_linear(T_START, target, 0.1, 1.0, q_from=Q_START)
+    assert not ENV.check_pose(target).ok
+
+
+@pytest.mark.parametrize("speed, acc", [("0.1", 1.0), (0.1, "fast"), (None, 1.0), (True, 1.0), ([0.1], 1.0),
+                                        (np.nan, 1.0), (0.1, np.inf), (-0.1, 1.0), (1e300, 1.0)])
+def test_speeds_must_be_finite_positive_numbers_within_the_limits(speed, acc):
+    with pytest.raises(SafetyViolation):
+        ENV.approve_linear(T_START, _T(0.1, 0.45, 0.45), speed, acc, q_from=Q_START)
+    with pytest.raises(SafetyViolation):
+        ENV.approve_joint(Q_START, Q_START + 0.05, speed, acc)
+
+
+@pytest.mark.parametrize("q", [Q_START[:5], np.append(Q_START, 0.0), Q_START + [np.nan, 0, 0, 0, 0, 0],
+                               Q_START + [1e9, 0, 0, 0, 0, 0], "joints", None])
+def test_joint_vectors_must_be_six_finite_numbers_within_the_limits(q):
+    with pytest.raises(SafetyViolation):
+        ENV.approve_joint(Q_START, q, 0.5, 1.0)
+    with pytest.raises(SafetyViolation):
+        ENV.approve_joint(q, Q_START, 0.5, 1.0)
+    if q is not None:
+        with pytest.raises(SafetyViolation):
+            ENV.approve_linear(T_START, _T(0.1, 0.45, 0.45), 0.1, 1.0, q_from=q)
+
+
+def test_obstacles_far_away_are_ignored_and_garbage_is_refused():
+    env = SafetyEnvelope(SafetyConfig())
+    xs, ys = np.meshgrid(np.linspace(-0.2, 0.2, 41), np.linspace(0.3, 0.6, 31))
+    chest = np.c_[xs.ravel(), ys.ravel(), 0.25 + 0.0 * xs.ravel()]
+    stray = np.array([[1e4, 1e4, 0.3], [-1e9, 0.4, 0.3], [100.0, 100.0, 1e6], [np.nan, 0.4, 0.3]])
+    env.update_obstacles(np.vstack([chest, stray]))
+    assert env._height[0].size < 200_000  # the map covers the workspace, not the stray points
+    assert not env.check_pose(_T(0.0, 0.45, 0.27)).ok and env.check_pose(_T(0.0, 0.45, 0.29)).ok
+    for bad in ("points", [[0.0, 0.1]], object()):
+        with pytest.raises(SafetyViolation):
+            env.update_obstacles(bad)
+    assert not env.check_pose(_T(0.0, 0.45, 0.27)).ok  # a refused update keeps the earlier obstacles

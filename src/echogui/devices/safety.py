@@ -15,6 +15,13 @@ The envelope (all in {B}, metres):
 - joint limits and IK reachability with a continuous joint solution from the current q (a
   straight Cartesian line that needs a branch switch or excessive joint speed is refused,
   because the controller would protective-stop on it).
+
+Inputs are checked before anything is computed from them: a pose must be a finite proper
+rigid transform (RᵀR = I, det R = +1, bottom row 0 0 0 1: a sheared, scaled or mirrored
+matrix describes no pose the robot can take), joint vectors six finite numbers, speeds and
+accelerations finite positive numbers, and both ends of a path inside the workspace box
+before the path is sampled, so the sampling is bounded by the box (a target 10⁶ m away
+once sampled its path for 10 s, then ran out of memory).
 """
 
 from __future__ import annotations
@@ -75,6 +82,43 @@ class SafetyConfig:
     # The arm's joint speed needed by a moveL at full speed must stay under this (rad/s).
     joint_speed_limit_for_linear_rad_s: float = kin.JOINT_SPEED_MAX_RAD_S * 0.8
     obstacle_cell_m: float = 0.01
+
+
+# A pose's rotation must be orthonormal to this (products of exact transforms stay ~1e-15).
+RIGID_TOL = 1e-6
+
+
+def _number(value, what: str) -> float:
+    """A finite real number (not a bool, a string or an array), else SafetyViolation."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise SafetyViolation([f"{what} must be a number, got {type(value).__name__}"])
+    return float(value)
+
+
+def _as_pose(T, name: str) -> np.ndarray:
+    """A finite proper rigid 4x4 transform as float64, else SafetyViolation naming it."""
+    try:
+        T = np.array(T, dtype=float)
+    except (TypeError, ValueError):
+        raise SafetyViolation([f"{name} pose is not numeric"]) from None
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise SafetyViolation([f"{name} pose is not a finite 4x4 transform"])
+    R = T[:3, :3]
+    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    if err > RIGID_TOL or np.linalg.det(R) <= 0 or np.abs(T[3] - (0.0, 0.0, 0.0, 1.0)).max() > 1e-12:
+        raise SafetyViolation([f"{name} pose is not a rigid transform (rotation error {err:.2g}, "
+                               f"det {np.linalg.det(R):.3g}, bottom row {T[3].tolist()})"])
+    return T
+
+
+def _as_joints(q, name: str) -> np.ndarray:
+    try:
+        q = np.array(q, dtype=float)
+    except (TypeError, ValueError):
+        raise SafetyViolation([f"{name} joint vector is not numeric"]) from None
+    if q.shape != (6,) or not np.all(np.isfinite(q)):
+        raise SafetyViolation([f"{name} joint vector is not 6 finite numbers"])
+    return q
 
 
 # ---------------------------------------------------------------- the approved motion
@@ -157,8 +201,16 @@ class SafetyEnvelope:
     def update_obstacles(self, points) -> None:
         """Obstacle points in {B} (e.g. the reconstructed body); replaces earlier ones."""
         c = self.config
-        P = np.asarray(points, dtype=float).reshape(-1, 3)
+        try:
+            P = np.array(points, dtype=float).reshape(-1, 3)
+        except (TypeError, ValueError):
+            raise SafetyViolation(["obstacle points must be an (N, 3) array of numbers"]) from None
         P = P[np.all(np.isfinite(P), axis=1)]
+        # Only points the TCP can come near matter: those under the workspace box, widened by
+        # the clearance (a stray return 10 km away once sized the height map to fill memory).
+        r = c.min_clearance_m + c.obstacle_cell_m
+        near = np.all((P[:, :2] >= self._lo[:2] - r) & (P[:, :2] <= self._hi[:2] + r), axis=1)
+        P = P[near]
         self._obstacle_count = len(P)
         if not len(P):
             self._height = None
@@ -185,10 +237,10 @@ class SafetyEnvelope:
         if self._height is None:
             return out
         grid, x0, y0, cell = self._height
-        ix = np.floor((p[:, 0] - x0) / cell).astype(int)
-        iy = np.floor((p[:, 1] - y0) / cell).astype(int)
-        inside = (ix >= 0) & (iy >= 0) & (ix < grid.shape[0]) & (iy < grid.shape[1])
-        out[inside] = grid[ix[inside], iy[inside]]
+        fx = np.floor((p[:, 0] - x0) / cell)
+        fy = np.floor((p[:, 1] - y0) / cell)
+        inside = (fx >= 0) & (fy >= 0) & (fx < grid.shape[0]) & (fy < grid.shape[1])  # before any int cast
+        out[inside] = grid[fx[inside].astype(int), fy[inside].astype(int)]
         return out
 
     # -- position checks, vectorised; one reason per kind of violation
@@ -233,10 +285,14 @@ class SafetyEnvelope:
 
     def check_pose(self, T_B_C, q_near=None) -> Verdict:
         """Is this TCP pose inside the envelope and reachable within the joint limits?"""
-        T = np.asarray(T_B_C, dtype=float)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            return Verdict(False, ("pose is not a finite 4x4 transform",))
+        try:
+            T = _as_pose(T_B_C, "the")
+            q_near = None if q_near is None else _as_joints(q_near, "the nearby")
+        except SafetyViolation as exc:
+            return Verdict(False, tuple(exc.reasons))
         reasons = self._position_reasons(T[None, :3, 3], "target")
+        if reasons:
+            return Verdict(False, tuple(reasons))
         if q_near is None:
             sols = [s for s in kin.ik_solutions(T, self._T_ft) if np.all(np.isfinite(s))]
             if not sols:
@@ -246,6 +302,8 @@ class SafetyEnvelope:
         return Verdict(not reasons, tuple(reasons))
 
     def _limit_reasons(self, speed, acc, vmax, amax, unit) -> list[str]:
+        speed = _number(speed, "speed")
+        acc = _number(acc, "acceleration")
         reasons = []
         if not (np.isfinite(speed) and speed > 0):
             reasons.append(f"speed must be positive, got {speed}")
@@ -268,23 +326,27 @@ class SafetyEnvelope:
         """Check a moveL from T_from (the current pose; `q_from` its joint angles, else the IK
         branch nearest UR's home posture) to T_to."""
         c = self.config
-        T_from = np.asarray(T_from, dtype=float)
-        T_to = np.asarray(T_to, dtype=float)
+        T_from = _as_pose(T_from, "start")
+        T_to = _as_pose(T_to, "target")
+        if q_from is not None:
+            q_from = _as_joints(q_from, "start")
         reasons = self._limit_reasons(speed, acc, c.max_tcp_speed_m_s, c.max_tcp_acc_m_s2, "m")
-        for name, T in (("start", T_from), ("target", T_to)):
-            if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-                raise SafetyViolation([f"{name} pose is not a finite 4x4 transform"])
+        reasons += self._position_reasons(T_to[None, :3, 3], "target")
+        # Both ends inside the (convex) box before sampling: the path between them is bounded.
+        outside = [f"{name} pose is outside the workspace box" for name, T in (("start", T_from), ("target", T_to))
+                   if np.any(T[:3, 3] < self._lo - 1e-9) or np.any(T[:3, 3] > self._hi + 1e-9)]
+        if outside:
+            raise SafetyViolation(reasons + [r for r in outside if r not in reasons and not r.startswith("target")])
         path = LinearPath(T_from, T_to)
         n = max(2, int(math.ceil(path.translation_m / c.path_step_m)) + 1,
                 int(math.ceil(path.rotation_rad / c.path_step_rad)) + 1)
         s = np.linspace(0.0, 1.0, n)
         T_path = path.poses(s)
-        reasons += self._position_reasons(T_path[-1:, :3, 3], "target")
         path_reasons = self._position_reasons(T_path[:, :3, 3], "path")
         reasons += [r for r in path_reasons if r.replace("path", "target", 1) not in reasons]
         if reasons:
             raise SafetyViolation(reasons)
-        q0 = np.asarray(q_from, dtype=float) if q_from is not None else kin.ik_closest(T_from, kin._HOME_SEED, self._T_ft)
+        q0 = q_from if q_from is not None else kin.ik_closest(T_from, kin._HOME_SEED, self._T_ft)
         if q0 is None:
             raise SafetyViolation(["start pose is out of the robot's reach"])
         # Continuity: each step's joint change, at the commanded speed, must stay below the
@@ -311,10 +373,8 @@ class SafetyEnvelope:
     def approve_joint(self, q_from, q_to, speed: float, acc: float) -> ApprovedMotion:
         """Check a moveJ: joint limits, and every TCP pose along the joint-space line (FK)."""
         c = self.config
-        q_from = np.asarray(q_from, dtype=float).reshape(6)
-        q_to = np.asarray(q_to, dtype=float).reshape(6)
-        if not (np.all(np.isfinite(q_from)) and np.all(np.isfinite(q_to))):
-            raise SafetyViolation(["joint vector is not finite"])
+        q_from = _as_joints(q_from, "start")
+        q_to = _as_joints(q_to, "target")
         reasons = self._limit_reasons(speed, acc, c.max_joint_speed_rad_s, c.max_joint_acc_rad_s2, "rad")
         reasons += self._joint_reasons(np.stack([q_from, q_to]), "target")
         if reasons:

@@ -179,7 +179,7 @@ def test_tcp_pose_at_history_follows_motion(sim):
         from echogui.devices.robot.trajectory import LinearPath
         T1 = T0.copy()
         T1[0, 3] += 0.05
-        sim._start_motion(LinearPath(T0, T1), 0.25, 2.0, True, sim.t_controller())
+        sim.script.start_motion(LinearPath(T0, T1), 0.25, 2.0, True, sim.t_controller())
     time.sleep(0.6)
     t_after = time.monotonic()
     np.testing.assert_allclose(sim.tcp_pose_at(t_before - 0.01)[:3, 3], T0[:3, 3], atol=1e-9)

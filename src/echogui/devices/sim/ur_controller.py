@@ -11,18 +11,16 @@ the GIL while connecting, so a same-process fake would deadlock. `ControllerProc
 its stdin; the world process uses `SimulatedURController` directly and reads the kinematic
 state (`tcp_pose_at`) to ray-cast the LiDAR.
 
-What it models (see ../../../../../shared/docs/ur-rtde.md):
-- the "program" = ur_rtde's rtde_control.script main loop: output_int_register_0 = 1 ready,
-  2 done; commands MOVEJ 1, MOVEJ_IK 2, MOVEL 3, MOVEL_FK 4, SPEED_STOP 15, SERVO_STOP 16,
-  SET_TCP 29, IK 30/46, PROTECTIVE_STOP 31, STOPL 33, STOPJ 34, 36/37, GET_TCP_OFFSET 40,
-  FK 43/44, IS_STEADY 47, IK-has-solution 60/61, STOP_SCRIPT 255; async moves with the
-  script's progress word in output_int_register_2;
-- any bytes on port 30003 start the program (runtime_state 2) when the robot can run;
-- moveL: straight TCP line, trapezoid speed profile, joint angles by IK nearest the
-  previous step (a branch jump or unreachable step is a protective stop, as the real
-  controller refuses such a move); moveJ: joint-space trapezoid;
-- faults: protective stop (ramp down along the path, program ends), emergency stop (fast
-  stop, power off), dropped connections (closed or silent), and clearing them.
+The parts (see ../../../../../shared/docs/ur-rtde.md):
+- `ur_motion`: the arm, moveL (straight TCP line, trapezoid, IK nearest the previous step)
+  and moveJ (joint-space trapezoid), and the limits a real controller enforces (tool and
+  joint speed, safety planes: a violation is a protective stop);
+- `ur_script`: ur_rtde's control script (the register hand-shake and its commands);
+- `ur_rtde_server`: RTDE recipes and the 500 Hz stream; `ur_dashboard`: the dashboard;
+- here: the modes, the control loop, the sockets, and faults: protective stop (ramp down
+  along the path, program ends), emergency stop (fast stop, power off), dropped connections
+  (closed or silent), a controller restart, and clearing them. Any exception in a tick
+  halts the arm and ends the program with the reason, never the control loop.
 """
 
 from __future__ import annotations
@@ -33,7 +31,6 @@ import math
 import os
 import select
 import socket
-import struct
 import subprocess
 import sys
 import threading
@@ -41,67 +38,24 @@ import time
 
 import numpy as np
 
-from echogui.core.geometry import T_to_pose_vector, pose_vector_to_T
+from echogui.core.geometry import pose_vector_to_T
 from echogui.devices.robot import kinematics as kin
 from echogui.devices.robot.state import PoseHistory
-from echogui.devices.robot.trajectory import JointPath, LinearPath, PathMotion
-from echogui.devices.sim import rtde_wire as W
+from echogui.devices.sim import ur_dashboard
+from echogui.devices.sim.ur_motion import ArmMotion, SafetyLimits
+from echogui.devices.sim.ur_rtde_server import RTDEServer, state_values
+from echogui.devices.sim.ur_script import RUNTIME_PLAYING, RUNTIME_STOPPED, ScriptInterpreter  # noqa: F401
 
 RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT = 30004, 29999, 30003
-CONTROLLER_VERSION = (5, 15, 0, 0)
-POLYSCOPE_VERSION_LINE = "URSoftware 5.15.0.0 (Jan 01 2024)"
 
 ROBOT_MODE_POWER_OFF, ROBOT_MODE_IDLE, ROBOT_MODE_RUNNING = 3, 5, 7
 SAFETY_NORMAL, SAFETY_PROTECTIVE_STOP, SAFETY_ROBOT_EMERGENCY_STOP = 1, 3, 7
-RUNTIME_STOPPED, RUNTIME_PLAYING = 1, 2
 
 # Decelerations of the simulated safety stops: category 2 (protective) ramps down along the
 # path, category 1 (e-stop) stops within a few tens of milliseconds.
 PROTECTIVE_STOP_DEC_LINEAR = 3.0  # m/s² (rad/s² for pure rotations)
 PROTECTIVE_STOP_DEC_JOINT = 10.0  # rad/s²
 ESTOP_DEC_FACTOR = 20.0
-# A joint step larger than this in one 2 ms cycle means IK switched branch (a singularity).
-MAX_JOINT_STEP_RAD = 0.05
-
-_REALTIME_CMDS = {24, 11, 9, 10, 6, 25, 26, 27, 38, 58, 66, 67, 68, 69, 70, 71}
-
-
-class _RTDEConn:
-    def __init__(self, sock: socket.socket, addr):
-        self.sock = sock
-        self.addr = addr
-        self.send_lock = threading.Lock()
-        self.out_names: list[str] = []
-        self.out_struct: struct.Struct | None = None
-        self.out_vec: list[bool] = []
-        self.out_every = 1
-        self.out_recipe_id = 0
-        self.inputs: dict[int, tuple[list[str], struct.Struct]] = {}
-        self.next_input_id = 1
-        self.started = False
-        self.closed = False
-
-    def send(self, data: bytes) -> bool:
-        with self.send_lock:
-            if self.closed:
-                return False
-            try:
-                self.sock.sendall(data)
-                return True
-            except OSError:
-                self.close()
-                return False
-
-    def close(self):
-        self.closed = True
-        try:
-            self.sock.shutdown(socket.SHUT_RDWR)
-        except OSError:
-            pass
-        try:
-            self.sock.close()
-        except OSError:
-            pass
 
 
 class SimulatedURController:
@@ -109,12 +63,16 @@ class SimulatedURController:
 
     Kinematic state is read with `tcp_pose_at(t_monotonic)` / `tcp_poses_at(ts)` (host
     monotonic seconds, interpolated from a 500 Hz history), `q()` and `tcp_pose()`.
+    `limits` (`ur_motion.SafetyLimits`) are the robot's safety configuration.
     """
+
+    ROBOT_MODE_POWER_OFF, ROBOT_MODE_IDLE, ROBOT_MODE_RUNNING = ROBOT_MODE_POWER_OFF, ROBOT_MODE_IDLE, ROBOT_MODE_RUNNING
+    SAFETY_NORMAL, SAFETY_PROTECTIVE_STOP = SAFETY_NORMAL, SAFETY_PROTECTIVE_STOP
 
     def __init__(self, host: str = "127.0.0.1", *, tcp_offset_m: float = kin.DEFAULT_TCP_OFFSET_M,
                  start_q=None, rate_hz: float = 500.0, history_s: float = 120.0,
                  serial_number: str = "20215500042", pstop_unlock_delay_s: float = 0.0,
-                 ports=(RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT)):
+                 ports=(RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT), limits: SafetyLimits | None = None):
         if not host.startswith("127."):
             raise ValueError(f"the simulated controller binds loopback addresses only, got {host!r}")
         self.host = host
@@ -122,53 +80,49 @@ class SimulatedURController:
         self.dt = 1.0 / rate_hz
         self.serial_number = serial_number
         self.pstop_unlock_delay_s = pstop_unlock_delay_s
-        self._T_ft = kin.tcp_transform(tcp_offset_m)
-        self._q = np.array(kin.default_start_q(self._T_ft) if start_q is None else start_q, dtype=float)
-        self._T = kin.fk(self._q, self._T_ft)
-        self._pose = T_to_pose_vector(self._T)
-        self._qd = np.zeros(6)
-        self._tcp_speed = np.zeros(6)
-        self._lock = threading.RLock()
+        self.limits = limits or SafetyLimits()
+        T_ft = kin.tcp_transform(tcp_offset_m)
+        self.arm = ArmMotion(T_ft, kin.default_start_q(T_ft) if start_q is None else start_q, self.dt, self.limits)
+        self.lock = self._lock = threading.RLock()
         self.history = PoseHistory(int(history_s * rate_hz))
+        self.script = ScriptInterpreter(self)
+        self.rtde = RTDEServer(self)
         # controller modes
         self.robot_mode = ROBOT_MODE_RUNNING
         self.safety_mode = SAFETY_NORMAL
-        self.runtime_state = RUNTIME_STOPPED
-        self._pstop_time = -math.inf
+        self.pstop_time = -math.inf
         self.fault_reason = ""
-        # registers
-        self.out_int = [0] * 48
-        self.out_double = [0.0] * 48
-        self.in_int = [0] * 48
-        self.in_double = [0.0] * 48
-        self._script_executing = False
-        self._blocked = None  # "move" | "stop" while a synchronous command is running
-        self._async_move = False
-        self._async_stop = False
-        self._wr_count = 0
-        self._op_id = 0
-        self._motion: PathMotion | None = None
-        self._motion_t0 = 0.0
-        self._program_loaded = ""
+        self.program_loaded = ""
         # time and threads
         self._tick = 0
         self._t0_host = 0.0
-        self._running = False
+        self.running = False
         self._silent = False
         self._listening = False
         self._listeners: dict[str, socket.socket] = {}
-        self._rtde_conns: list[_RTDEConn] = []
         self._other_socks: list[socket.socket] = []
         self._threads: list[threading.Thread] = []
-        self.commands_log: list[tuple[float, int]] = []  # (controller time, cmd) for tests
-        self._static = self._static_values()
+        self._restore_timer: threading.Timer | None = None
+
+    # ---------------------------------------------------------------- compatibility views
+    @property
+    def _pose(self) -> np.ndarray:
+        return self.arm.pose
+
+    @property
+    def runtime_state(self) -> int:
+        return self.script.runtime_state
+
+    @property
+    def commands_log(self) -> list:
+        return self.script.commands_log
 
     # ---------------------------------------------------------------- lifecycle
     def start(self):
         self._t0_host = time.monotonic()
         self.history.offset = self._t0_host
         self._record(0.0)
-        self._running = True
+        self.running = True
         self._open_listeners()
         t = threading.Thread(target=self._loop, name="ur-sim-loop", daemon=True)
         t.start()
@@ -176,7 +130,9 @@ class SimulatedURController:
         return self
 
     def close(self):
-        self._running = False
+        self.running = False
+        if self._restore_timer is not None:
+            self._restore_timer.cancel()
         self._close_listeners()
         self._close_clients()
         for t in self._threads:
@@ -220,9 +176,7 @@ class SimulatedURController:
         self._listeners.clear()
 
     def _close_clients(self):
-        for c in list(self._rtde_conns):
-            c.close()
-        self._rtde_conns.clear()
+        self.rtde.close_all()
         for s in list(self._other_socks):
             try:
                 s.shutdown(socket.SHUT_RDWR)
@@ -235,8 +189,8 @@ class SimulatedURController:
         self._other_socks.clear()
 
     def _accept_loop(self, name, lsock):
-        handler = {"rtde": self._serve_rtde, "dashboard": self._serve_dashboard, "script": self._serve_script}[name]
-        while self._running:
+        handler = {"rtde": self.rtde.serve, "dashboard": self._serve_dashboard, "script": self._serve_script}[name]
+        while self.running:
             try:
                 r, _, _ = select.select([lsock], [], [], 0.2)
             except (OSError, ValueError):
@@ -256,11 +210,11 @@ class SimulatedURController:
 
     def q(self) -> np.ndarray:
         with self._lock:
-            return self._q.copy()
+            return self.arm.q.copy()
 
     def tcp_pose(self) -> np.ndarray:
         with self._lock:
-            return self._T.copy()
+            return self.arm.T.copy()
 
     def tcp_pose_at(self, t_monotonic: float) -> np.ndarray:
         """T_B_C at a host monotonic time (clamped to the recorded span)."""
@@ -272,19 +226,19 @@ class SimulatedURController:
 
     @property
     def tcp_transform(self) -> np.ndarray:
-        return self._T_ft.copy()
+        return self.arm.T_ft.copy()
 
     # ---------------------------------------------------------------- fault injection
     def trigger_protective_stop(self, reason: str = "injected protective stop"):
         with self._lock:
-            self._protective_stop(reason)
+            self.protective_stop(reason)
 
     def trigger_emergency_stop(self, reason: str = "injected emergency stop"):
         with self._lock:
             self.safety_mode = SAFETY_ROBOT_EMERGENCY_STOP
             self.fault_reason = reason
-            self._stop_motion(ESTOP_DEC_FACTOR)
-            self._end_program()
+            self.stop_motion(fast=True)
+            self.script.end_program()
             self.robot_mode = ROBOT_MODE_POWER_OFF
 
     def drop_connections(self, mode: str = "close"):
@@ -298,6 +252,29 @@ class SimulatedURController:
         self._close_listeners()
         self._close_clients()
 
+    def restart(self, down_s: float = 2.0):
+        """A controller reboot: every connection drops, the arm stops where it is, the
+        program and registers are gone, and after `down_s` the ports answer again with the
+        robot powered off (it needs `power on` + `brake release`, as after a real boot)."""
+        if not (0.0 <= down_s <= 600.0):
+            raise ValueError("restart time must be within 0..600 s")
+        with self._lock:
+            self.arm.halt()
+            self.script.end_program()
+            self.script.reset_registers()
+            self.robot_mode = ROBOT_MODE_POWER_OFF
+            self.safety_mode = SAFETY_NORMAL
+            self.fault_reason = "controller restarted"
+            self.program_loaded = ""
+        self.drop_connections("close")
+        self._restore_timer = threading.Timer(down_s, self._restore_after_restart)
+        self._restore_timer.daemon = True
+        self._restore_timer.start()
+
+    def _restore_after_restart(self):
+        if self.running and not self._listening:
+            self._open_listeners()
+
     def clear_faults(self, full: bool = False):
         """Release an e-stop button and restore connections. The robot then needs dashboard
         `power on` + `brake release`, and a protective stop needs `unlock protective stop`,
@@ -310,19 +287,45 @@ class SimulatedURController:
                 self.robot_mode = ROBOT_MODE_RUNNING
             self.fault_reason = ""
         self._silent = False
-        if not self._listening and self._running:
+        if not self._listening and self.running:
             self._open_listeners()
 
     def status(self) -> dict:
         with self._lock:
-            return {"t": self.t_controller(), "q": self._q.tolist(), "tcp_pose": self._pose.tolist(),
+            return {"t": self.t_controller(), "q": self.arm.q.tolist(), "tcp_pose": self.arm.pose.tolist(),
                     "robot_mode": self.robot_mode, "safety_mode": self.safety_mode,
-                    "runtime_state": self.runtime_state, "moving": self._motion is not None,
-                    "fault_reason": self.fault_reason, "out_int": self.out_int[:3],
-                    "commands": [c for _, c in self.commands_log[-50:]]}
+                    "runtime_state": self.script.runtime_state, "moving": self.arm.motion is not None,
+                    "fault_reason": self.fault_reason, "out_int": self.script.out_int[:3],
+                    "tcp_speed": self.arm.tcp_speed.tolist(), "qd": self.arm.qd.tolist(),
+                    "loop_alive": any(t.is_alive() for t in self._threads if t.name == "ur-sim-loop"),
+                    "commands": [c for _, c in self.script.commands_log[-50:]]}
 
-    # ---------------------------------------------------------------- state bits
-    def _safety_status_bits(self) -> int:
+    # ---------------------------------------------------------------- modes and stops
+    def can_run_program(self) -> bool:
+        return self.safety_mode == SAFETY_NORMAL and self.robot_mode == ROBOT_MODE_RUNNING
+
+    def stop_motion(self, fast: bool = False):
+        m = self.arm.motion
+        if m is None:
+            return
+        dec = PROTECTIVE_STOP_DEC_LINEAR if m.path.kind == "linear" else PROTECTIVE_STOP_DEC_JOINT
+        self.arm.stop(self.t_controller(), dec * (ESTOP_DEC_FACTOR if fast else 1.0))
+
+    def protective_stop(self, reason):
+        self.safety_mode = SAFETY_PROTECTIVE_STOP
+        self.fault_reason = reason
+        self.pstop_time = time.monotonic()
+        self.stop_motion()
+        self.script.end_program()  # on a real robot the protective stop ends the control script
+
+    def script_error(self, reason):
+        """A runtime error in the program: the arm stops along its path, the program ends."""
+        self.fault_reason = reason
+        self.stop_motion()
+        self.script.kill_async_move()
+        self.script.end_program()
+
+    def safety_status_bits(self) -> int:
         if self.safety_mode == SAFETY_NORMAL:
             return 1
         if self.safety_mode == SAFETY_PROTECTIVE_STOP:
@@ -331,18 +334,18 @@ class SimulatedURController:
             return (1 << 6) | (1 << 7)
         return 1 << 9
 
-    def _robot_status_bits(self) -> int:
+    def robot_status_bits(self) -> int:
         bits = 0
         if self.robot_mode in (4, ROBOT_MODE_IDLE, ROBOT_MODE_RUNNING):
             bits |= 1
-        if self.runtime_state == RUNTIME_PLAYING:
+        if self.script.playing:
             bits |= 2
         return bits
 
     # ---------------------------------------------------------------- the control loop
     def _loop(self):
         next_t = self._t0_host + self.dt
-        while self._running:
+        while self.running:
             now = time.monotonic()
             if now < next_t:
                 time.sleep(next_t - now)
@@ -353,367 +356,43 @@ class SimulatedURController:
             with self._lock:
                 self._tick += ticks
                 t = self._tick * self.dt
-                self._step_motion(t, ticks * self.dt)
-                self._step_script(t)
+                try:
+                    self._control_tick(t, ticks * self.dt)
+                except Exception as exc:  # noqa: BLE001 - whatever a tick meets, the loop lives
+                    self.arm.halt()
+                    self.script.end_program()
+                    self.fault_reason = f"controller error: {type(exc).__name__}: {exc}"
                 self._record(t)
-                payload_vals = self._dynamic_values(t)
+                payload_vals = state_values(self, t)
             next_t = self._t0_host + (self._tick + 1) * self.dt
             if not self._silent:
-                self._stream(payload_vals)
+                self.rtde.stream(self._tick, payload_vals)
+
+    def _control_tick(self, t, dt):
+        event, reason = self.arm.step(t, dt)
+        if event == "violation":
+            self.protective_stop(reason)
+        if event:
+            self.script.motion_finished()
+        self.script.step(t)
 
     def _record(self, t):
-        self.history.append(t, self._pose)
+        self.history.append(t, self.arm.pose)
 
-    def _step_motion(self, t, dt):
-        m = self._motion
-        if m is None:
-            self._qd[:] = 0.0
-            self._tcp_speed[:] = 0.0
-            return
-        tau = t - self._motion_t0
-        s = m.sample(tau)
-        q_prev, p_prev = self._q, self._T.copy()
-        if m.path.kind == "linear":
-            T = m.path.pose(s)
-            q = kin.ik_closest(T, q_prev, self._T_ft)
-            if q is None or np.max(np.abs(q - q_prev)) > MAX_JOINT_STEP_RAD * max(1.0, dt / self.dt):
-                self._protective_stop("moveL path leaves the reachable workspace or crosses a singularity")
-                self._motion = None  # nowhere valid to ramp down to: hold the last reachable pose
-                self._qd[:] = 0.0
-                self._tcp_speed[:] = 0.0
-                return
-        else:
-            q = m.path.q(s)
-            T = kin.fk(q, self._T_ft)
-        self._qd = (q - q_prev) / dt
-        v = (T[:3, 3] - p_prev[:3, 3]) / dt
-        dR = p_prev[:3, :3].T @ T[:3, :3]
-        from scipy.spatial.transform import Rotation  # noqa: PLC0415 - cheap after first import
-        w = p_prev[:3, :3] @ Rotation.from_matrix(dR).as_rotvec() / dt
-        self._tcp_speed = np.concatenate([v, w])
-        self._q, self._T = q, T
-        self._pose = T_to_pose_vector(T)
-        if m.finished(tau):
-            if m.reached_end(tau):
-                # Land exactly on the commanded target, as the controller's final setpoint.
-                if m.path.kind == "linear":
-                    self._T = m.path.T1.copy()
-                    self._pose = T_to_pose_vector(self._T)
-            self._motion = None
-            self._qd[:] = 0.0
-            self._tcp_speed[:] = 0.0
-            if self._async_move:
-                self._async_move = False
-                self._write_async(-1)
-            if self._async_stop:
-                self._async_stop = False
-                self._write_async(-1)
-            if self._blocked is not None:
-                self._blocked = None
-                self._signal_done()
-
-    # -- ur_rtde's control script, one sync() per tick
-    def _write_async(self, value: int):
-        self._wr_count = 0 if self._wr_count >= 127 else self._wr_count + 1
-        if value == 0:
-            self._op_id = 0 if self._op_id >= 127 else self._op_id + 1
-        reg = self._wr_count * 65536 + self._op_id * 16777216
-        if value >= 0:
-            reg += min(value, 32767) + 32768
-        self.out_int[2] = reg
-
-    def _signal_done(self):
-        self.out_int[0] = 2
-
-    def _start_program(self):
-        if self.runtime_state == RUNTIME_PLAYING:
-            return
-        if self.safety_mode != SAFETY_NORMAL or self.robot_mode != ROBOT_MODE_RUNNING:
-            return  # the real controller refuses to start a program in this state
-        self.runtime_state = RUNTIME_PLAYING
-        self._script_executing = False
-        self._blocked = None
-        self._async_move = self._async_stop = False
-        self._write_async(-1)  # reset_async_progress()
-        self.out_int[0] = 1  # signal_ready()
-
-    def _end_program(self):
-        self.runtime_state = RUNTIME_STOPPED
-        self._blocked = None
-        self._script_executing = False
-
-    def _step_script(self, t):
-        if self.runtime_state != RUNTIME_PLAYING or self._blocked is not None:
-            return
-        cmd = self.in_int[0]
-        if cmd in _REALTIME_CMDS:
-            self._process(cmd, t)
-            self.out_int[0] = 1
-        elif cmd == 0:
-            self._script_executing = False
-            self.out_int[0] = 1
-        elif not self._script_executing:
-            self._script_executing = True
-            self._process(cmd, t)
-
-    def _kill_async_move(self):
-        if self._async_move:
-            self._async_move = False
-            self._write_async(-1)
-
-    def _start_motion(self, path, speed, acc, asynchronous, t):
-        self._kill_async_move()
-        speed = max(float(speed), 1e-6)
-        acc = max(float(acc), 1e-6)
-        self._motion = PathMotion(path, speed, acc)
-        self._motion_t0 = t
-        if asynchronous:
-            self._async_move = True
-            self._write_async(0)
-            self._signal_done()
-        else:
-            self._blocked = "move"
-
-    def _stop_motion(self, dec_factor=1.0, dec=None):
-        m = self._motion
-        if m is None:
-            return
-        if dec is None:
-            dec = PROTECTIVE_STOP_DEC_LINEAR if m.path.kind == "linear" else PROTECTIVE_STOP_DEC_JOINT
-        m.stop(self.t_controller() - self._motion_t0, dec * dec_factor)
-
-    def _protective_stop(self, reason):
-        self.safety_mode = SAFETY_PROTECTIVE_STOP
-        self.fault_reason = reason
-        self._pstop_time = time.monotonic()
-        self._stop_motion()
-        self._end_program()  # on a real robot the protective stop ends the control script
-
-    def _process(self, cmd: int, t: float):
-        self.commands_log.append((t, cmd))
-        d = self.in_double
-        asynchronous = self.in_int[1] == 1
-        done = True
-        if cmd in (1, 2, 3, 4):
-            speed, acc = d[6], d[7]
-            if cmd in (1, 4):
-                q_target = np.array(d[0:6])
-            if cmd in (2, 3):
-                T_target = pose_vector_to_T(np.array(d[0:6]))
-            if cmd == 2:
-                q_target = kin.ik_closest(T_target, self._q, self._T_ft)
-            if cmd == 4:
-                T_target = kin.fk(q_target, self._T_ft)
-            if cmd in (1, 2):
-                if q_target is None or not kin.within_joint_limits(q_target):
-                    self._protective_stop("moveJ target outside the joint limits or unreachable")
-                    return
-                self._start_motion(JointPath(self._q, q_target), speed, acc, asynchronous, t)
-            else:
-                self._start_motion(LinearPath(self._T, T_target), speed, acc, asynchronous, t)
-            done = False
-        elif cmd in (33, 34):
-            dec = max(d[0], 1e-3)
-            stop_move = True
-            if self._async_stop:
-                stop_move = False
-                self._async_stop = False
-                self._write_async(-1)
-            if stop_move:
-                self._kill_async_move()
-            if self._motion is not None:
-                self._motion.stop(t - self._motion_t0, dec) if not self._motion.stopping else None
-                if asynchronous:
-                    self._async_stop = True
-                    self._write_async(0)
-                else:
-                    self._blocked = "stop"
-                    done = False
-        elif cmd in (15, 16):
-            if self._motion is not None:
-                self._kill_async_move()
-                self._motion.stop(t - self._motion_t0, max(d[0], 1e-3))
-                self._blocked = "stop"
-                done = False
-        elif cmd == 29:
-            self._T_ft = pose_vector_to_T(np.array(d[0:6]))
-            self._T = kin.fk(self._q, self._T_ft)
-            self._pose = T_to_pose_vector(self._T)
-        elif cmd == 31:
-            self._protective_stop("protective stop requested by the client")
-            return
-        elif cmd in (36, 37):
-            self.out_int[1] = 1
-        elif cmd == 40:
-            self.out_double[0:6] = T_to_pose_vector(self._T_ft).tolist()
-        elif cmd == 43:
-            self.out_double[0:6] = self._pose.tolist()
-        elif cmd == 44:
-            T = kin.fk(np.array(d[0:6]), pose_vector_to_T(np.array(d[6:12])))
-            self.out_double[0:6] = T_to_pose_vector(T).tolist()
-        elif cmd in (30, 46):
-            near = np.array(d[6:12]) if cmd == 30 else self._q
-            q = kin.ik_closest(pose_vector_to_T(np.array(d[0:6])), near, self._T_ft)
-            if q is None:
-                self._protective_stop("get_inverse_kin: no solution")
-                return
-            self.out_double[0:6] = q.tolist()
-        elif cmd == 47:
-            self.out_int[1] = int(self._motion is None)
-        elif cmd in (60, 61):
-            near = np.array(d[6:12]) if cmd == 61 else self._q
-            self.out_int[1] = int(kin.ik_closest(pose_vector_to_T(np.array(d[0:6])), near, self._T_ft) is not None)
-        elif cmd == 255:
-            self._stop_motion()
-            self._kill_async_move()
-            self._end_program()
-            return
-        if done:
-            self._signal_done()
-
-    # ---------------------------------------------------------------- streaming
-    def _static_values(self) -> dict:
-        vals = {}
-        for name, typ in W.OUTPUT_TYPES.items():
-            n = W.TYPE_SIZES[typ]
-            zero = 0 if typ in ("UINT64", "UINT32", "INT32", "VECTOR6INT32", "UINT8") else 0.0
-            vals[name] = tuple([zero] * n) if n > 1 else zero
-        vals.update(joint_mode=(253,) * 6, speed_scaling=1.0, target_speed_fraction=1.0,
-                    actual_main_voltage=48.0, actual_robot_voltage=48.0, actual_joint_voltage=(48.0,) * 6,
-                    joint_temperatures=(30.0,) * 6, actual_tool_accelerometer=(0.0, 0.0, 9.81),
-                    payload=0.35, payload_cog=(0.0, 0.0, 0.05), actual_execution_time=0.3)
-        return vals
-
-    def _dynamic_values(self, t) -> dict:
-        q = tuple(self._q.tolist())
-        qd = tuple(self._qd.tolist())
-        pose = tuple(self._pose.tolist())
-        speed = tuple(self._tcp_speed.tolist())
-        v = {
-            "timestamp": t, "actual_q": q, "target_q": q, "actual_qd": qd, "target_qd": qd,
-            "actual_TCP_pose": pose, "target_TCP_pose": pose, "actual_TCP_speed": speed,
-            "target_TCP_speed": speed, "robot_mode": self.robot_mode, "safety_mode": self.safety_mode,
-            "runtime_state": self.runtime_state, "robot_status_bits": self._robot_status_bits(),
-            "safety_status_bits": self._safety_status_bits(),
-            "joint_mode": (255 if self.robot_mode == ROBOT_MODE_RUNNING else 253,) * 6,
-        }
-        for i in range(3):
-            v[f"output_int_register_{i}"] = self.out_int[i]
-        for i in range(6):
-            v[f"output_double_register_{i}"] = self.out_double[i]
-        return v
-
-    def _stream(self, dyn: dict):
-        tick = self._tick
-        for c in list(self._rtde_conns):
-            if c.closed:
-                self._rtde_conns.remove(c)
-                continue
-            if not c.started or c.out_struct is None or tick % c.out_every:
-                continue
-            flat = [c.out_recipe_id]
-            static = self._static
-            for name, is_vec in zip(c.out_names, c.out_vec):
-                val = dyn.get(name)
-                if val is None:
-                    val = static[name]
-                if is_vec:
-                    flat.extend(val)
-                else:
-                    flat.append(val)
-            try:
-                data = c.out_struct.pack(*flat)
-            except struct.error:
-                continue
-            c.send(W.pack(W.DATA_PACKAGE, data))
-
-    # ---------------------------------------------------------------- RTDE clients
-    def _serve_rtde(self, sock, addr):
-        c = _RTDEConn(sock, addr)
-        self._rtde_conns.append(c)
-        reader = W.MessageReader()
-        sock.settimeout(0.5)
-        try:
-            while self._running and not c.closed:
-                try:
-                    data = sock.recv(65536)
-                except socket.timeout:
-                    continue
-                if not data:
-                    break
-                for mtype, payload in reader.feed(data):
-                    self._handle_rtde(c, mtype, payload)
-        except (OSError, ValueError):
-            pass
-        finally:
-            c.close()
-
-    def _handle_rtde(self, c: _RTDEConn, mtype: int, payload: bytes):
-        if mtype == W.REQUEST_PROTOCOL_VERSION:
-            c.send(W.pack(mtype, b"\x01"))
-        elif mtype == W.GET_URCONTROL_VERSION:
-            c.send(W.pack(mtype, struct.pack(">IIII", *CONTROLLER_VERSION)))
-        elif mtype == W.CONTROL_PACKAGE_SETUP_OUTPUTS:
-            freq = struct.unpack(">d", payload[:8])[0] if len(payload) >= 8 else 500.0
-            names = W.split_names(payload[8:])
-            types = [W.OUTPUT_TYPES.get(n, "NOT_FOUND") for n in names]
-            if "NOT_FOUND" not in types and names:
-                c.out_recipe_id = 1
-                c.out_names = names
-                c.out_vec = [W.TYPE_SIZES[t] > 1 for t in types]
-                c.out_struct = W.recipe_struct(types)
-                c.out_every = max(1, int(round((1.0 / self.dt) / max(freq, 1.0))))
-                rid = 1
-            else:
-                rid = 0
-            c.send(W.pack(mtype, bytes([rid]) + ",".join(types).encode()))
-        elif mtype == W.CONTROL_PACKAGE_SETUP_INPUTS:
-            names = W.split_names(payload)
-            types = [W.input_type(n) for n in names]
-            rid = c.next_input_id
-            c.next_input_id += 1
-            if "NOT_FOUND" not in types:
-                c.inputs[rid] = (names, W.recipe_struct(types))
-            c.send(W.pack(mtype, bytes([rid]) + ",".join(types).encode()))
-        elif mtype == W.CONTROL_PACKAGE_START:
-            with c.send_lock:
-                try:
-                    c.sock.sendall(W.pack(mtype, b"\x01"))
-                except OSError:
-                    c.closed = True
-                c.started = c.out_struct is not None
-        elif mtype == W.CONTROL_PACKAGE_PAUSE:
-            with c.send_lock:
-                c.started = False
-                try:
-                    c.sock.sendall(W.pack(mtype, b"\x01"))
-                except OSError:
-                    c.closed = True
-        elif mtype == W.DATA_PACKAGE and payload:
-            recipe = c.inputs.get(payload[0])
-            if recipe is None:
-                return
-            names, st = recipe
-            try:
-                vals = st.unpack(payload[:st.size])[1:]
-            except struct.error:
-                return
-            self._apply_inputs(names, vals)
-
-    def _apply_inputs(self, names, vals):
+    def apply_inputs(self, names, vals):
         with self._lock:
             for name, v in zip(names, vals):
                 if name.startswith("input_int_register_"):
-                    self.in_int[int(name[19:])] = v
+                    self.script.in_int[int(name[19:])] = v
                 elif name.startswith("input_double_register_"):
-                    self.in_double[int(name[22:])] = v
+                    self.script.in_double[int(name[22:])] = v
 
-    # ---------------------------------------------------------------- script port
+    # ---------------------------------------------------------------- script and dashboard ports
     def _serve_script(self, sock, addr):
         self._other_socks.append(sock)
         sock.settimeout(0.5)
         try:
-            while self._running:
+            while self.running:
                 try:
                     data = sock.recv(65536)
                 except socket.timeout:
@@ -721,7 +400,7 @@ class SimulatedURController:
                 if not data:
                     break
                 with self._lock:
-                    self._start_program()
+                    self.script.start_program()
         except OSError:
             pass
         finally:
@@ -730,121 +409,9 @@ class SimulatedURController:
             except OSError:
                 pass
 
-    # ---------------------------------------------------------------- dashboard
     def _serve_dashboard(self, sock, addr):
         self._other_socks.append(sock)
-        sock.settimeout(0.5)
-        buf = b""
-        try:
-            sock.sendall(b"Connected: Universal Robots Dashboard Server\n")
-            while self._running:
-                try:
-                    data = sock.recv(4096)
-                except socket.timeout:
-                    continue
-                if not data:
-                    break
-                buf += data
-                while b"\n" in buf:
-                    line, buf = buf.split(b"\n", 1)
-                    reply, close = self._dashboard(line.decode("utf-8", "replace").strip())
-                    sock.sendall((reply + "\n").encode())
-                    if close:
-                        return
-        except OSError:
-            pass
-        finally:
-            try:
-                sock.close()
-            except OSError:
-                pass
-
-    def _dashboard(self, cmd: str) -> tuple[str, bool]:
-        from echogui.devices.robot.state import ROBOT_MODE_NAMES, SAFETY_MODE_NAMES  # noqa: PLC0415
-        low = cmd.lower()
-        with self._lock:
-            if low == "polyscopeversion":
-                return POLYSCOPE_VERSION_LINE, False
-            if low == "get serial number":
-                return self.serial_number, False
-            if low == "get robot model":
-                return "UR5", False
-            if low == "robotmode":
-                return f"Robotmode: {ROBOT_MODE_NAMES.get(self.robot_mode, '?')}", False
-            if low == "safetymode":
-                return f"Safetymode: {SAFETY_MODE_NAMES.get(self.safety_mode, '?')}", False
-            if low == "safetystatus":
-                return f"Safetystatus: {SAFETY_MODE_NAMES.get(self.safety_mode, '?')}", False
-            if low == "programstate":
-                state = "PLAYING" if self.runtime_state == RUNTIME_PLAYING else "STOPPED"
-                return f"{state} {self._program_loaded or '<unnamed>'}", False
-            if low == "running":
-                return f"Program running: {'true' if self.runtime_state == RUNTIME_PLAYING else 'false'}", False
-            if low == "is in remote control":
-                return "true", False
-            if low == "unlock protective stop":
-                if self.safety_mode == SAFETY_PROTECTIVE_STOP:
-                    if time.monotonic() - self._pstop_time < self.pstop_unlock_delay_s:
-                        return ("Cannot unlock protective stop until 5s after occurrence. "
-                                "Always inspect cause of protective stop before unlocking"), False
-                    self.safety_mode = SAFETY_NORMAL
-                    self.fault_reason = ""
-                return "Protective stop releasing", False
-            if low == "close safety popup":
-                return "closing safety popup", False
-            if low == "close popup":
-                return "closing popup", False
-            if low.startswith("popup"):
-                return "showing popup", False
-            if low == "power on":
-                if self.safety_mode != SAFETY_NORMAL:
-                    return "Failed to execute: power on", False
-                if self.robot_mode == ROBOT_MODE_POWER_OFF:
-                    self.robot_mode = ROBOT_MODE_IDLE
-                return "Powering on", False
-            if low == "power off":
-                self._stop_motion(ESTOP_DEC_FACTOR)
-                self._end_program()
-                self.robot_mode = ROBOT_MODE_POWER_OFF
-                return "Powering off", False
-            if low == "brake release":
-                if self.robot_mode in (ROBOT_MODE_IDLE, 4):
-                    self.robot_mode = ROBOT_MODE_RUNNING
-                return "Brake releasing", False
-            if low.startswith("load "):
-                self._program_loaded = cmd[5:].strip()
-                return f"Loading program: {self._program_loaded}", False
-            if low == "get loaded program":
-                return f"Loaded program: {self._program_loaded}" if self._program_loaded else "No program loaded", False
-            if low == "play":
-                if not self._program_loaded:
-                    return "Failed to execute: play", False
-                self._start_program()
-                ok = self.runtime_state == RUNTIME_PLAYING
-                return ("Starting program" if ok else "Failed to execute: play"), False
-            if low == "stop":
-                if self.runtime_state == RUNTIME_PLAYING:
-                    self._stop_motion()
-                    self._kill_async_move()
-                    self._end_program()
-                return "Stopped", False
-            if low == "pause":
-                return "Pausing program", False
-            if low == "restart safety":
-                self.safety_mode = SAFETY_NORMAL
-                self.robot_mode = ROBOT_MODE_POWER_OFF
-                return "Restarting safety", False
-            if low == "isprogramsaved":
-                return f"true {self._program_loaded or '<unnamed>'}", False
-            if low.startswith("addtolog"):
-                return "Added log message", False
-            if low.startswith("setuserrole"):
-                return f"Setting user role: {cmd[12:].strip()}", False
-            if low == "quit":
-                return "Disconnected", True
-            if low == "shutdown":
-                return "Shutting down", True
-        return f"could not understand: '{cmd}'", False
+        ur_dashboard.serve(self, sock)
 
 
 # ---------------------------------------------------------------- separate process
@@ -897,6 +464,9 @@ class ControllerProcess:
     def clear_faults(self, full: bool = False):
         self.command("clear full" if full else "clear")
 
+    def restart(self, down_s: float = 2.0):
+        self.command(f"restart {down_s}")
+
     def status(self) -> dict:
         return json.loads(self.command("status"))
 
@@ -934,8 +504,14 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="Simulated UR5e controller (RTDE 30004, dashboard 29999, script 30003)")
     ap.add_argument("--host", default="127.0.0.1", help="loopback address to bind (127.x.y.z)")
     ap.add_argument("--tcp-offset", type=float, default=kin.DEFAULT_TCP_OFFSET_M, help="probe length along flange z, m")
+    ap.add_argument("--workcell-limits", action="store_true",
+                    help="the work cell's safety planes and tool-speed limit (default: UR's normal preset)")
     args = ap.parse_args(argv)
-    ctrl = SimulatedURController(args.host, tcp_offset_m=args.tcp_offset)
+    limits = None
+    if args.workcell_limits:
+        from echogui.core.planning import DEFAULT_LAYOUT  # noqa: PLC0415
+        limits = SafetyLimits.for_workcell(DEFAULT_LAYOUT)
+    ctrl = SimulatedURController(args.host, tcp_offset_m=args.tcp_offset, limits=limits)
     try:
         ctrl.start()
     except OSError as exc:
@@ -954,6 +530,8 @@ def main(argv=None) -> int:
                     ctrl.drop_connections(cmd.split()[1] if " " in cmd else "close")
                 elif cmd.startswith("clear"):
                     ctrl.clear_faults(full=cmd.endswith("full"))
+                elif cmd.startswith("restart"):
+                    ctrl.restart(float(cmd.split()[1]) if " " in cmd else 2.0)
                 elif cmd == "status":
                     print(json.dumps(ctrl.status()), flush=True)
                     continue

@@ -14,7 +14,8 @@ On start the process prints one JSON line on stdout, e.g.
      "board_T_B": [[...]], "layout": {...}, "phantom": "male_stocky", "seed": 0, "pid": 123}
 and runs until SIGINT/SIGTERM (or, with --exit-on-stdin-eof, until its parent closes
 stdin). Lines on stdin inject faults and answer one line each ("ok", "error ...", or JSON):
-`pstop`, `estop`, `drop [close|silent]`, `clear [full]`, `status` go to the controller;
+`pstop`, `estop`, `drop [close|silent]`, `clear [full]`, `restart [DOWN_S]`, `status` go to the
+controller;
 `lidar METHOD [ARG...]` calls the emulator's fault-injection method of that name.
 A start-up failure (port in use, bad phantom, link path taken) prints one line on stderr
 and exits with status 2.
@@ -98,6 +99,7 @@ class World:
     def start(self) -> dict:
         from echogui.devices.sim.c1_emulator import C1Emulator
         from echogui.devices.sim.ur_controller import SimulatedURController
+        from echogui.devices.sim.ur_motion import SafetyLimits
 
         if self.lidar_link is None:
             self._tmpdir = tempfile.mkdtemp(prefix="echogui-sim-")
@@ -107,7 +109,8 @@ class World:
             raise InputError("LiDAR link path exists and is not a symlink", link)
         if not link.parent.is_dir():
             raise InputError("folder of the LiDAR link path does not exist", link.parent)
-        self.controller = SimulatedURController(self.config.robot_host, tcp_offset_m=float(mount.T_F_C[2, 3]))
+        self.controller = SimulatedURController(self.config.robot_host, tcp_offset_m=float(mount.T_F_C[2, 3]),
+                                                limits=SafetyLimits.for_workcell(self.config.layout))
         try:
             self.controller.start()
         except OSError as exc:
@@ -165,6 +168,8 @@ class World:
                 c.drop_connections(args[0] if args else "close")
             elif cmd == "clear":
                 c.clear_faults(full=bool(args and args[0] == "full"))
+            elif cmd == "restart":
+                c.restart(float(args[0]) if args else 2.0)
             elif cmd == "status":
                 st = {"robot": c.status()}
                 stats = getattr(self.emulator, "stats", None)
