@@ -299,3 +299,41 @@ def test_load_calibration_rejects_non_json(tmp_path):
     path.write_text('{"T_C_L": [')
     with pytest.raises(InputError, match="not a valid calibration file"):
         load_calibration(path)
+
+
+@pytest.fixture(scope="module")
+def calibration_json():
+    return calibrate(capture(seed=0)).to_json()
+
+
+def _shift(d, metres):
+    d["T_C_L"][0][3] += metres
+    d["translation_m"][0] += metres
+
+
+@pytest.mark.parametrize("corrupt, message", [
+    (lambda d: _shift(d, 100.0), "puts the LiDAR 100 m from the TCP"),
+    (lambda d: _shift(d, 1e9), "from the TCP"),
+    (lambda d: d["translation_m"].__setitem__(0, d["translation_m"][0] + 0.01), "disagree with 'T_C_L'"),
+    (lambda d: d["T_C_L"].__setitem__(2, [-v for v in d["T_C_L"][2][:3]] + [d["T_C_L"][2][3]]),
+     "not a rigid transform"),  # a mirrored z row: det -1
+    (lambda d: d.__setitem__("created_utc", 5), "'created_utc' must be a string"),
+    (lambda d: d.__setitem__("residuals_m", "many"), "'residuals_m' must be a list of finite numbers"),
+    (lambda d: d.__setitem__("residuals_m", [1.0, None]), "'residuals_m'"),
+    (lambda d: d.__setitem__("residual_pose", [0.5]), "'residual_pose' must be a list of integers"),
+    (lambda d: d.__setitem__("pose_inliers", {"a": 1}), "'pose_inliers'"),
+    (lambda d: d.__setitem__("pose_used", [1, 0]), "'pose_used'"),
+    (lambda d: d.__setitem__("outlier_poses", [10 ** 30]), "'outlier_poses'"),
+    (lambda d: d.__setitem__("outlier_details", ["pose 3"]), "'outlier_details'"),
+    (lambda d: d.__setitem__("covariance_rot_trans", [[1, 2]]), "'covariance_rot_trans'"),
+    (lambda d: d.__setitem__("solver", []), "'solver' must be an object"),
+    (lambda d: d.__setitem__("params", "x"), "'params' must be an object"),
+    (lambda d: d.__setitem__("n_inliers", 10 ** 400), "n_inliers|not a valid"),
+])
+def test_a_calibration_file_of_the_wrong_kind_or_place_is_refused(tmp_path, calibration_json, corrupt, message):
+    d = json.loads(json.dumps(calibration_json))
+    corrupt(d)
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(d))
+    with pytest.raises(InputError, match=message):
+        load_calibration(path)

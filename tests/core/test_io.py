@@ -74,3 +74,74 @@ def test_cloud_with_nans_drops_them_and_says_so(tmp_path):
     io.write_cloud_ply(tmp_path / "b.ply", np.full((5, 3), np.nan))
     with pytest.raises(InputError, match="NaN"):
         io.read_cloud_ply(tmp_path / "b.ply")
+
+
+def _reflect(d):
+    d["tcp_poses"][1, :3, 2] *= -1.0  # orthonormal but det -1: a mirror image, not a rotation
+
+
+@pytest.mark.parametrize("change, message", [
+    (_reflect, "reflection"),
+    (lambda d: d["tcp_poses"].__setitem__((0, 0, 3), 1e9), "from the base"),
+    (lambda d: d["tcp_poses"].__setitem__((0, 3, 0), 0.5), "not rigid"),
+])
+def test_robot_poses_must_be_proper_rotations_near_the_robot(tmp_path, change, message):
+    d = calib_arrays()
+    change(d)
+    io.save_npz_atomic(tmp_path / "c.npz", **d)
+    with pytest.raises(InputError, match=message):
+        io.load_calibration_capture(tmp_path / "c.npz")
+
+
+def test_a_sweep_index_other_than_the_two_sweeps_is_refused(tmp_path):
+    m, n = 50, 100
+    d = {"robot_t": np.linspace(0, 1, m), "robot_tcp_poses": np.broadcast_to(np.eye(4), (m, 4, 4)).copy(),
+         "lidar_t": np.linspace(0, 1, n), "angle_deg": np.linspace(0, 359, n), "range_m": np.full(n, 0.4),
+         "quality": np.full(n, 40, np.uint8), "sweep_index": np.zeros(n, np.int8)}
+    d["sweep_index"][5] = 7
+    io.save_npz_atomic(tmp_path / "s.npz", **d)
+    with pytest.raises(InputError, match="'sweep_index' must be 0 or 1 .*found 7"):
+        io.load_sweep_capture(tmp_path / "s.npz")
+
+
+def test_an_npz_claiming_gigabytes_is_refused_before_it_is_inflated(tmp_path):
+    import zipfile
+    io.save_npz_atomic(tmp_path / "c.npz", **calib_arrays())
+    data = bytearray((tmp_path / "c.npz").read_bytes())
+    with zipfile.ZipFile(tmp_path / "c.npz") as z:
+        infos = z.infolist()
+    # Patch the central directory's uncompressed size of the first member to 8 GB - 1.
+    cd = data.rfind(b"PK\x01\x02", 0, len(data))
+    first = data.find(b"PK\x01\x02")
+    assert first >= 0 and cd >= first and infos
+    data[first + 24:first + 28] = (0xFFFFFFFE).to_bytes(4, "little")
+    (tmp_path / "big.npz").write_bytes(bytes(data))
+    with pytest.raises(InputError):
+        io.load_calibration_capture(tmp_path / "big.npz")
+
+
+@pytest.mark.parametrize("text, message", [
+    ('{"n": ' + "9" * 5000 + "}", "not a valid"),
+    ("[" * 100000 + "]" * 100000, "nested too deeply|not a valid"),
+    ('{"a": 1', "not a valid"),
+    ("[1, 2]", "must hold a JSON object"),
+    (b"\xff\xfe{}", "not a valid"),
+])
+def test_json_that_python_cannot_or_should_not_parse_is_refused(tmp_path, text, message):
+    p = tmp_path / "x.json"
+    p.write_bytes(text if isinstance(text, bytes) else text.encode())
+    with pytest.raises(InputError, match=message):
+        io.read_json(p)
+
+
+def test_json_special_files_and_typed_fields(tmp_path):
+    import os
+    os.mkfifo(tmp_path / "fifo.json")
+    with pytest.raises(InputError, match="not a regular file"):
+        io.read_json(tmp_path / "fifo.json")
+    d = {"a": 1.5, "b": True, "c": [1, 2], "big": 10 ** 30, "s": "x", "inf": float("inf")}
+    assert io.typed(d, "a", "number", None) == 1.5 and io.typed(d, "zz", "int", None, default=3) == 3
+    for key, kind in (("b", "number"), ("b", "int"), ("big", "int"), ("s", "list"), ("inf", "number"),
+                      ("c", "dict"), ("a", "ints")):
+        with pytest.raises(InputError, match=f"'{key}' must be"):
+            io.typed(d, key, kind, tmp_path)

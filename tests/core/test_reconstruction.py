@@ -123,3 +123,24 @@ def test_read_raw_cloud_rejects_bad_files(tmp_path, bad):
     p.write_bytes(b"" if bad == "empty" else b"hello world\n")
     with pytest.raises(InputError, match="raw.ply"):
         read_raw_cloud(p)
+
+
+def test_samples_in_a_robot_stream_gap_are_refused_not_interpolated():
+    from echogui.core.errors import InputError
+    sw = sweep_capture()
+    t = sw["robot_t"]
+    # a 60 % gap of the first sweep: the states in it are gone
+    s0 = t[t < t[0] + 4.0]
+    cut = (t > s0[0] + 0.2 * (s0[-1] - s0[0])) & (t < s0[0] + 0.8 * (s0[-1] - s0[0]))
+    gapped = dict(sw, robot_t=t[~cut], robot_tcp_poses=sw["robot_tcp_poses"][~cut])
+    with pytest.raises(InputError, match="gaps of up to"):
+        reconstruct(gapped, T_C_L)
+    two = dict(sw, robot_t=t[[0, -1]], robot_tcp_poses=sw["robot_tcp_poses"][[0, -1]])
+    with pytest.raises(InputError, match="gaps"):
+        reconstruct(two, T_C_L)
+    # a few short holes (a loaded host skipping ticks) only drop the samples inside them
+    holes = np.zeros(t.size, bool)
+    holes[100:160] = True  # 0.12 s
+    cloud = reconstruct(dict(sw, robot_t=t[~holes], robot_tcp_poses=sw["robot_tcp_poses"][~holes]), T_C_L)
+    assert 0 < cloud.counts["in_robot_gap"] < 0.05 * cloud.counts["samples"]
+    assert len(cloud) == len(reconstruct(sw, T_C_L)) - cloud.counts["in_robot_gap"]

@@ -50,7 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    from echogui.cli._common import join_axis_values
+
+    argv = join_axis_values(sys.argv[1:] if argv is None else list(argv))
     parser = build_parser()
     args, rest = parser.parse_known_args(argv)
     if args.command is None:
@@ -67,6 +69,13 @@ def main(argv: list[str] | None = None) -> int:
     except NotConvergedError as exc:
         print(f"echogui {args.command}: not converged: {exc}", file=sys.stderr)
         return exc.exit_status
+    except OSError as exc:  # a file the checks could not foresee (permissions, disk full, ...)
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"echogui {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except MemoryError:
+        print(f"echogui {args.command}: error: not enough memory for this input", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"echogui {args.command}: interrupted", file=sys.stderr)
         return 130

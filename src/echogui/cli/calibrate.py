@@ -24,7 +24,7 @@ def run(args) -> int:
     from echogui.core.errors import InputError
     from echogui.core.io import load_calibration_capture
 
-    out = output_path(args.output)
+    out = output_path(args.output, args.capture)
     params = CalibrationParams(sector_deg=tuple(args.sector_deg), seed=args.seed, refine=args.refine)
     capture = load_calibration_capture(args.capture)
     try:

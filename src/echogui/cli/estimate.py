@@ -80,7 +80,7 @@ def run(args) -> int:
     from echogui.core.probe_pose import ProbePoseParams
     from echogui.core.registration import RegistrationParams
 
-    out = output_path(args.output)
+    out = output_path(args.output, args.raw)
     check_axes(args.head_axis, args.anterior_axis)
     if not (0.0 <= args.standoff_m <= 0.5):
         raise InputError(f"--standoff-m must be within 0..0.5 m, got {args.standoff_m}")

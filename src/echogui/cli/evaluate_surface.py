@@ -13,22 +13,14 @@ def add_arguments(p):
 
 
 def _read_truth(path):
-    """Mesh PLY (faces) or point PLY -> (points, triangles|None)."""
-    import numpy as np
-    import open3d as o3d
+    """Mesh PLY (faces) or point PLY -> (points, triangles|None), through the one PLY reader."""
+    from echogui.core import ply
 
-    from echogui.core.io import read_cloud_ply
-
-    with open(path, "rb") as fh:
-        head = fh.read(4096)
-    if b"element face" in head and not b"element face 0" in head:
-        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-            m = o3d.io.read_triangle_mesh(str(path))
-        if len(m.triangles):
-            v = np.asarray(m.vertices, float)
-            if np.all(np.isfinite(v)):
-                return v, np.asarray(m.triangles)
-    pts, _ = read_cloud_ply(path, "ground-truth cloud", min_points=10)
+    header, _ = ply.read_elements(path, "ground truth")
+    face = header.element("face")
+    if face is not None and face.count:
+        return ply.read_mesh(path, "ground-truth mesh")
+    pts, _ = ply.read_cloud(path, "ground-truth cloud", min_points=10)
     return pts, None
 
 
@@ -43,7 +35,7 @@ def run(args) -> int:
     from echogui.core.io import read_cloud_ply, to_jsonable, write_json_atomic
     from echogui.core.preprocessing import PreprocessParams, check_cloud
 
-    out = output_path(args.output) if args.output else None
+    out = output_path(args.output, args.cloud, args.ground_truth) if args.output else None
     cloud, _ = read_cloud_ply(args.cloud, "point cloud", min_points=10)
     check_cloud(cloud, PreprocessParams(min_points=10), source=args.cloud)
     if not Path(args.ground_truth).is_file():
@@ -54,6 +46,7 @@ def run(args) -> int:
     metrics["cloud"], metrics["ground_truth_file"] = str(args.cloud), str(args.ground_truth)
     fig = args.figure or (str(Path(out).with_suffix(".png")) if out else None)
     if fig:
+        fig = str(output_path(fig, args.cloud, args.ground_truth, out))
         error_figure(fig, detail["aligned"], detail["d_aligned"], gt, title=f"{Path(args.cloud).name} vs ground truth")
         metrics["figure"] = fig
     if out:

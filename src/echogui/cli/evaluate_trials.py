@@ -13,15 +13,19 @@ def add_arguments(p):
 def run(args) -> int:
     import json
     import sys
-    from pathlib import Path
 
+    import numpy as np
+
+    from echogui.cli._common import output_folder
     from echogui.core.errors import InputError
-    from echogui.core.evaluation_trials import read_trials_csv, trials_report, write_trials_outputs
+    from echogui.core.evaluation_trials import OUTPUT_FILES, read_trials_csv, trials_report, write_trials_outputs
     from echogui.core.io import to_jsonable
 
-    if args.output and Path(args.output).exists() and not Path(args.output).is_dir():
-        raise InputError("report folder path is a file", args.output)
+    if args.output:
+        output_folder(args.output, OUTPUT_FILES, args.trials)
     report = trials_report(read_trials_csv(args.trials))
+    if not np.isfinite(report["overall"]["mean_m"]):
+        raise InputError("the tangential errors are not finite numbers", args.trials)
     if args.output:
         files = write_trials_outputs(report, args.output)
         for s, v in report["per_subject"].items():

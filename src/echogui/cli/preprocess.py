@@ -19,7 +19,7 @@ def run(args) -> int:
     import sys
     from pathlib import Path
 
-    from echogui.cli._common import output_path
+    from echogui.cli._common import output_folder, output_path
     from echogui.cli.estimate import defer_open3d_plotly
 
     defer_open3d_plotly()
@@ -27,16 +27,17 @@ def run(args) -> int:
     from echogui.core.io import read_cloud_ply, write_cloud_ply
     from echogui.core.preprocessing import PreprocessParams, preprocess
 
-    out = output_path(args.output)
+    out = output_path(args.output, args.raw)
     check_axes(args.head_axis, args.anterior_axis)
     points, _ = read_cloud_ply(args.raw, "raw cloud")
     res = preprocess(points, PreprocessParams(), args.head_axis, args.anterior_axis, source=args.raw)
     write_cloud_ply(out, res.points, normals=res.normals)
     if args.stages_dir:
-        d = Path(args.stages_dir)
+        names = [f"{i}_{s.name}.ply" for i, s in enumerate(res.stages)]
+        d = output_folder(args.stages_dir, names, args.raw, out)
         d.mkdir(parents=True, exist_ok=True)
-        for i, s in enumerate(res.stages):
-            write_cloud_ply(d / f"{i}_{s.name}.ply", s.points)
+        for name, s in zip(names, res.stages):
+            write_cloud_ply(output_path(str(d / name), args.raw, out), s.points)
     counts = " -> ".join(f"{s.name} {s.count}" for s in res.stages)
     total = sum(s.elapsed_s for s in res.stages)
     print(f"{counts} in {total:.2f} s -> {out}", file=sys.stderr)

@@ -24,12 +24,17 @@ def run(args) -> int:
     from echogui.core.io import load_sweep_capture
     from echogui.core.reconstruction import ReconstructionParams, reconstruct, write_raw_cloud
 
-    out = output_path(args.output)
+    out = output_path(args.output, args.sweeps, args.calibration)
     sweeps = load_sweep_capture(args.sweeps)
     calib = load_calibration(args.calibration)
     t0 = time.perf_counter()
-    cloud = reconstruct(sweeps, calib.T_C_L, ReconstructionParams(
-        sector_deg=tuple(args.sector_deg), latency_s=args.latency_s))
+    try:
+        cloud = reconstruct(sweeps, calib.T_C_L, ReconstructionParams(
+            sector_deg=tuple(args.sector_deg), latency_s=args.latency_s))
+    except InputError as exc:
+        if exc.path is None:  # name the capture the problem was found in
+            raise InputError(exc.detail, args.sweeps) from None
+        raise
     elapsed = time.perf_counter() - t0
     if len(cloud) == 0:
         raise InputError("no LiDAR return falls in the sector during the robot stream "

@@ -44,57 +44,61 @@ def _open(args) -> int:
 
 def _export(args) -> int:
     import zipfile
-    from pathlib import Path
 
     from echogui.cli._common import output_path
     from echogui.core.io import atomic_path
     from echogui.core.session import Session
 
     s = Session.open(args.session)
-    out = output_path(args.output)
+    files = s.export_files()  # the listed files only: no symlink, nothing from outside the folder
+    out = output_path(args.output, *files, inside_forbidden=[s.path])
     with atomic_path(out, suffix=".zip") as tmp:
         with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as z:
-            for f in sorted(Path(s.path).iterdir()):
-                if f.is_file() and not f.name.startswith("."):
-                    z.write(f, arcname=f"{s.path.name}/{f.name}")
+            for f in files:
+                z.write(f, arcname=f"{s.path.name}/{f.name}")
     print(out)
     return 0
 
 
 def _reprocess(args) -> int:
+    """Everything is computed before anything is written, and the writes are one batch: a
+    failure at any point leaves the session exactly as it was."""
     import sys
 
     from echogui.core.calibration import load_calibration
     from echogui.core.errors import InputError
+    from echogui.core.estimate import EstimateParams, estimate
     from echogui.core.reconstruction import reconstruct
     from echogui.core.session import Session
 
     s = Session.open(args.session)
-    if args.calibration:
-        calib = load_calibration(args.calibration)
-        s.save_calibration(calib)
-    elif s.has("calibration"):
-        calib = s.load_calibration()
-    else:
-        calib = None
+    new_calib = load_calibration(args.calibration) if args.calibration else None
+    calib = new_calib if new_calib is not None else s.load_calibration() if s.has("calibration") else None
+    cloud = None
     if s.has("sweeps") and calib is not None:
-        cloud = reconstruct(s.load_sweeps(), calib.T_C_L)
-        s.save_raw_cloud(cloud)
+        try:
+            cloud = reconstruct(s.load_sweeps(), calib.T_C_L)
+        except InputError as exc:
+            raise InputError(exc.detail, exc.path or s.file("sweeps")) from None
+        if len(cloud) == 0:
+            raise InputError("no LiDAR return falls in the sector during the robot stream", s.file("sweeps"))
         points = cloud.points
     elif s.has("raw_cloud"):
         points = s.load_raw_cloud().points
     else:
         raise InputError("nothing to reprocess: no sweeps with a calibration and no raw cloud", s.path)
-
-    from echogui.core.estimate import EstimateParams, estimate
-
     params = EstimateParams(template=args.template, head_axis=args.head_axis,
                             anterior_axis=args.anterior_axis, method=args.method)
-    result = estimate(points, params)
-    s.save_clean_cloud(result.preprocess.points, result.preprocess.normals)
-    s.save_pose(result.pose, params={"template": args.template, "method": args.method,
-                                     "head_axis": args.head_axis, "anterior_axis": args.anterior_axis})
-    s.log_event("reprocessed", method=args.method, template=args.template)
+    result = estimate(points, params, source=s.file("raw_cloud") if cloud is None else s.file("sweeps"))
+    with s.batch():
+        if new_calib is not None:
+            s.save_calibration(new_calib)
+        if cloud is not None:
+            s.save_raw_cloud(cloud)
+        s.save_clean_cloud(result.preprocess.points, result.preprocess.normals)
+        s.save_pose(result.pose, params={"template": args.template, "method": args.method,
+                                         "head_axis": args.head_axis, "anterior_axis": args.anterior_axis})
+        s.log_event("reprocessed", method=args.method, template=args.template)
     print(s.summary())
     if not result.pose.get("converged", False):
         print(f"echogui session: not converged: {result.pose.get('reason', '')}", file=sys.stderr)

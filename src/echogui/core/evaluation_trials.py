@@ -20,6 +20,7 @@ from __future__ import annotations
 import warnings
 
 import csv
+import io
 from pathlib import Path
 
 import numpy as np
@@ -41,35 +42,76 @@ def tangential_error(p_S, n_S, marker) -> np.ndarray:
     return e if e.size > 1 else e.reshape(())
 
 
+MAX_FIELD_CHARS = 200      # a subject or trial name; a number
+MAX_TRIALS_BYTES = 64 << 20
+MAX_COORD_M = 100.0        # probe points and markers are in the work cell, metres
+# A cell starting with one of these is a formula to a spreadsheet (=cmd|' /C calc'!A0):
+# written out with a leading apostrophe, the usual neutralisation.
+_FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
+
+
 def read_trials_csv(path) -> list[dict]:
-    path = Path(path)
-    if not path.is_file():
-        raise InputError("no such trials file", path)
+    """Rows of TRIALS.csv, checked: names printable and short, every number finite, points
+    within MAX_COORD_M of the base, normals finite and not zero. InputError with the line."""
+    from echogui.core.io import regular_file
+
+    path = regular_file(path, "trials file")
+    if path.stat().st_size > MAX_TRIALS_BYTES:
+        raise InputError(f"trials file is larger than {MAX_TRIALS_BYTES >> 20} MB", path)
     try:
-        with open(path, newline="") as fh:
-            reader = csv.DictReader(fh)
-            header = reader.fieldnames or []
-            missing = [c for c in COLUMNS if c not in header]
-            if missing:
-                raise InputError(f"TRIALS.csv lacks the column(s) {', '.join(missing)}", path)
-            rows = []
-            for k, r in enumerate(reader, start=2):
-                try:
-                    row = {"subject": str(r["subject"]).strip(), "trial": str(r["trial"]).strip()}
-                    for c in COLUMNS[2:]:
-                        row[c] = float(r[c])
-                except (TypeError, ValueError):
-                    raise InputError(f"line {k}: a number is missing or not numeric", path) from None
-                if not all(np.isfinite(row[c]) for c in COLUMNS[2:]):
-                    raise InputError(f"line {k}: NaN or infinite value", path)
-                if np.linalg.norm([row["normal_x"], row["normal_y"], row["normal_z"]]) < 1e-9:
-                    raise InputError(f"line {k}: the normal is zero", path)
-                rows.append(row)
+        text = path.read_bytes().decode("utf-8-sig")
     except UnicodeDecodeError:
-        raise InputError("not a text CSV file", path) from None
+        raise InputError("not a text CSV file (not UTF-8)", path) from None
+    if "\x00" in text:
+        raise InputError("not a text CSV file (it holds NUL bytes)", path)
+    rows = []
+    try:
+        reader = csv.DictReader(io.StringIO(text, newline=""))
+        header = reader.fieldnames or []
+        missing = [c for c in COLUMNS if c not in header]
+        if missing:
+            raise InputError(f"TRIALS.csv lacks the column(s) {', '.join(missing)}", path)
+        for k, r in enumerate(reader, start=2):
+            rows.append(_trial_row(r, k, path))
+    except csv.Error as exc:
+        raise InputError(f"not a readable CSV file ({exc})", path) from None
     if not rows:
         raise InputError("TRIALS.csv has no trial rows", path)
     return rows
+
+
+def _trial_row(r: dict, k: int, path) -> dict:
+    row = {}
+    for c in ("subject", "trial"):
+        v = r.get(c)
+        v = "" if v is None else str(v).strip()
+        if not v or len(v) > MAX_FIELD_CHARS or not v.isprintable():
+            raise InputError(f"line {k}: '{c}' must be 1..{MAX_FIELD_CHARS} printable characters", path)
+        row[c] = v
+    try:
+        for c in COLUMNS[2:]:
+            v = r.get(c)
+            if v is None or len(v) > MAX_FIELD_CHARS:
+                raise ValueError
+            row[c] = float(v)
+    except (TypeError, ValueError):
+        raise InputError(f"line {k}: a number is missing or not numeric", path) from None
+    if not all(np.isfinite(row[c]) for c in COLUMNS[2:]):
+        raise InputError(f"line {k}: NaN or infinite value", path)
+    points = [row[c] for c in COLUMNS[2:] if not c.startswith("normal")]
+    if max(abs(v) for v in points) > MAX_COORD_M:
+        raise InputError(f"line {k}: a point lies more than {MAX_COORD_M:g} m from the robot base "
+                         "(not metres in this work cell)", path)
+    n = np.array([row["normal_x"], row["normal_y"], row["normal_z"]])
+    if not (1e-9 < np.abs(n).max() < 1e6) or np.linalg.norm(n) < 1e-9:
+        raise InputError(f"line {k}: the normal is zero or not a direction", path)
+    return row
+
+
+def _cell(v):
+    """A CSV cell a spreadsheet shows as text, never runs as a formula."""
+    s = str(v)
+    return "'" + s if s.startswith(_FORMULA_START) else s
 
 
 def trials_report(rows: list[dict]) -> dict:
@@ -136,25 +178,30 @@ def _icc(df) -> dict:
             "icc_all": {k: {"ICC": float(v["ICC"]), "CI95": [float(x) for x in v["CI95" if "CI95" in v.index else "CI95%"]]} for k, v in t.iterrows()}}
 
 
+OUTPUT_FILES = ("trials.csv", "subjects.csv", "report.json", "strip_plot.png")
+
+
 def write_trials_outputs(report: dict, out_dir) -> dict:
-    """trials.csv (per trial), subjects.csv (Table III), report.json, strip_plot.png (Fig. 9)."""
-    from echogui.core.io import write_json_atomic
+    """trials.csv (per trial), subjects.csv (Table III), report.json, strip_plot.png (Fig. 9),
+    each written atomically; names in the CSVs can never run as spreadsheet formulas."""
+    from echogui.core.io import atomic_path, write_json_atomic
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / "trials.csv", "w", newline="") as fh:
+    with atomic_path(out / "trials.csv") as tmp, open(tmp, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["subject", "trial", "e_par_m"])
         for t in report["trials"]:
-            w.writerow([t["subject"], t["trial"], f"{t['e_par_m']:.6f}"])
-    with open(out / "subjects.csv", "w", newline="") as fh:
+            w.writerow([_cell(t["subject"]), _cell(t["trial"]), f"{t['e_par_m']:.6f}"])
+    with atomic_path(out / "subjects.csv") as tmp, open(tmp, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["subject", "n", "mean_mm", "sd_mm", "min_mm", "max_mm"])
         for s, v in report["per_subject"].items():
-            w.writerow([s, v["n"], f"{v['mean_m'] * 1e3:.2f}", f"{v['sd_m'] * 1e3:.2f}",
+            w.writerow([_cell(s), v["n"], f"{v['mean_m'] * 1e3:.2f}", f"{v['sd_m'] * 1e3:.2f}",
                         f"{v['min_m'] * 1e3:.2f}", f"{v['max_m'] * 1e3:.2f}"])
     write_json_atomic(out / "report.json", report)
-    strip_plot(out / "strip_plot.png", report)
+    with atomic_path(out / "strip_plot.png") as tmp:
+        strip_plot(tmp, report)
     return {"trials_csv": out / "trials.csv", "subjects_csv": out / "subjects.csv",
             "report_json": out / "report.json", "strip_plot_png": out / "strip_plot.png"}
 

@@ -9,7 +9,9 @@ a crash never leaves a half-written file under the final name.
 from __future__ import annotations
 
 import json
+import math
 import os
+import stat
 import tempfile
 import zipfile
 from io import BytesIO
@@ -86,17 +88,76 @@ def save_npz_atomic(path: str | Path, **arrays) -> None:
                 zf.writestr(info, buf.getvalue())
 
 
-def read_json(path: str | Path, what: str = "JSON file") -> dict:
+MAX_JSON_BYTES = 64 << 20  # a calibration with every residual is ~1 MB
+MAX_NPZ_BYTES = 4 << 30    # uncompressed; a capture is a few MB
+
+
+def regular_file(path: str | Path, what: str) -> Path:
+    """`path` as a Path if it names an existing regular file (a symlink to one counts),
+    else InputError: missing, or a folder, FIFO, socket or device (reading a FIFO would
+    block, a device never ends)."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"no such {what}", path)
     try:
-        data = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"not a valid {what} ({exc.__class__.__name__}: {exc})", path) from None
+        st = path.stat()
+    except FileNotFoundError:
+        raise InputError(f"no such {what}", path) from None
+    except OSError as exc:
+        raise InputError(f"cannot open {what} ({exc.strerror or exc})", path) from None
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError(f"{what} is not a regular file", path)
+    return path
+
+
+def read_json(path: str | Path, what: str = "JSON file") -> dict:
+    """A JSON object from a file. InputError for anything else: missing, not a regular
+    file, larger than MAX_JSON_BYTES, not UTF-8, not JSON, an integer of more digits than
+    Python converts (4,300), nesting deeper than the parser's recursion limit."""
+    path = regular_file(path, what)
+    try:
+        if path.stat().st_size > MAX_JSON_BYTES:
+            raise InputError(f"{what} is larger than {MAX_JSON_BYTES >> 20} MB", path)
+        data = json.loads(path.read_bytes().decode("utf-8"))
+    except InputError:
+        raise
+    except OSError as exc:
+        raise InputError(f"cannot read {what} ({exc.strerror or exc})", path) from None
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:  # ValueError covers JSONDecodeError
+        detail = "nested too deeply" if isinstance(exc, RecursionError) else f"{exc.__class__.__name__}: {exc}"
+        raise InputError(f"not a valid {what} ({str(detail)[:160]})", path) from None
     if not isinstance(data, dict):
         raise InputError(f"{what} must hold a JSON object", path)
     return data
+
+
+def typed(d: dict, key: str, kind, path, what: str | None = None, default=None):
+    """d[key] if it has the JSON type `kind` ('number', 'int', 'bool', 'str', 'list',
+    'dict', 'numbers' = a list of finite numbers, 'ints' = a list of integers), `default`
+    when absent; InputError naming the key otherwise. Numbers must be finite."""
+    if key not in d:
+        return default
+    v = d[key]
+    name = what or f"'{key}'"
+    ok = {
+        "number": lambda x: _is_number(x) and math.isfinite(x),
+        "int": lambda x: isinstance(x, int) and not isinstance(x, bool) and abs(x) < 2 ** 63,
+        "bool": lambda x: isinstance(x, bool),
+        "str": lambda x: isinstance(x, str),
+        "list": lambda x: isinstance(x, list),
+        "dict": lambda x: isinstance(x, dict),
+        "numbers": lambda x: isinstance(x, list) and all(_is_number(e) and math.isfinite(e) for e in x),
+        "ints": lambda x: isinstance(x, list) and all(isinstance(e, int) and not isinstance(e, bool)
+                                                      and abs(e) < 2 ** 63 for e in x),
+    }[kind](v)
+    if not ok:
+        words = {"number": "a finite number", "int": "an integer", "bool": "true or false", "str": "a string",
+                 "list": "a list", "dict": "an object", "numbers": "a list of finite numbers",
+                 "ints": "a list of integers"}
+        raise InputError(f"{name} must be {words[kind]}", path)
+    return v
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and (not isinstance(x, int) or abs(x) < 2 ** 63)
 
 
 # ---------------------------------------------------------------------------------------
@@ -134,10 +195,13 @@ SWEEP_CAPTURE = (
 
 def load_npz(path: str | Path, fields: tuple[Field, ...], what: str) -> dict[str, np.ndarray]:
     """Load an npz with allow_pickle=False and check every field; return plain arrays."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"no such {what}", path)
+    path = regular_file(path, what)
     try:
+        with zipfile.ZipFile(path) as zf:  # before np.load inflates anything
+            total = sum(i.file_size for i in zf.infolist())
+        if total > MAX_NPZ_BYTES:
+            raise InputError(f"{what} would unpack to {total / 2 ** 30:.1f} GB (more than "
+                             f"{MAX_NPZ_BYTES >> 30} GB): not a capture", path)
         with np.load(path, allow_pickle=False) as z:
             present = set(z.files)
             out = {}
@@ -152,8 +216,10 @@ def load_npz(path: str | Path, fields: tuple[Field, ...], what: str) -> dict[str
                 out[k] = z[k]
     except InputError:
         raise
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as exc:
-        raise InputError(f"cannot read {what}: not a complete .npz file ({exc})", path) from None
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError, ValueError, MemoryError,
+            NotImplementedError, KeyError) as exc:
+        raise InputError(f"cannot read {what}: not a complete .npz file ({type(exc).__name__}: "
+                         f"{str(exc)[:120]})", path) from None
     for f in fields:
         if f.key not in out:
             continue
@@ -211,15 +277,34 @@ def load_sweep_capture(path: str | Path) -> dict[str, np.ndarray]:
     if not np.all(np.isfinite(d["angle_deg"])):
         raise InputError("'angle_deg' contains NaN or infinite values", path)
     _check_rigid(d["robot_tcp_poses"], "robot_tcp_poses", path)
+    bad = ~np.isin(d["sweep_index"], (0, 1))
+    if bad.any():
+        raise InputError(f"'sweep_index' must be 0 or 1 (the two sweeps), found {int(d['sweep_index'][bad][0])}",
+                         path)
     return d
 
 
+# Robot poses in {B}: a UR5e reaches 0.85 m; anything beyond this is not a pose of this arm.
+MAX_POSE_TRANSLATION_M = 5.0
+
+
 def _check_rigid(T: np.ndarray, key: str, path) -> None:
+    """Proper rigid transforms (RᵀR = I, det R = +1, bottom row 0 0 0 1) that place the
+    TCP within MAX_POSE_TRANSLATION_M of the base."""
+    if len(T) == 0:
+        return
     R = T[:, :3, :3]
     err = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max(initial=0.0)
     bottom = np.abs(T[:, 3, :] - np.array([0, 0, 0, 1.0])).max(initial=0.0)
     if err > 1e-4 or bottom > 1e-9:
         raise InputError(f"'{key}' are not rigid transforms (rotation error {err:.2g})", path)
+    det = np.linalg.det(R)
+    if np.any(det < 0):
+        raise InputError(f"'{key}' {int(np.argmax(det < 0))} is a reflection (det R = -1), not a rotation", path)
+    far = np.linalg.norm(T[:, :3, 3], axis=1)
+    if far.max() > MAX_POSE_TRANSLATION_M:
+        raise InputError(f"'{key}' {int(np.argmax(far))} places the TCP {far.max():.3g} m from the base "
+                         f"(more than {MAX_POSE_TRANSLATION_M:g} m: not a pose of this robot, or not metres)", path)
 
 
 # ---------------------------------------------------------------------------------------
@@ -250,28 +335,9 @@ def write_cloud_ply(path: str | Path, points: np.ndarray, normals: np.ndarray | 
 
 
 def read_cloud_ply(path: str | Path, what: str = "point cloud", min_points: int = 1):
-    """Read a PLY cloud -> (points (N,3) float64, attributes dict). Raises InputError."""
-    import open3d as o3d
+    """Read a PLY cloud -> (points (N,3) float64, attributes dict). Raises InputError.
+    The one reader (`core.ply`): header checked against the file size, finite points of a
+    plausible size in metres; rows with a NaN/inf coordinate dropped and counted."""
+    from echogui.core import ply
 
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"no such {what}", path)
-    with open(path, "rb") as fh:
-        head = fh.read(3)
-    if head != b"ply":
-        raise InputError(f"{what} is not a PLY file", path)
-    pcd = o3d.t.io.read_point_cloud(str(path))
-    if "positions" not in pcd.point or len(pcd.point.positions) == 0:
-        raise InputError(f"{what} has no points (empty or truncated PLY)", path)
-    pts = pcd.point.positions.numpy().astype(np.float64)
-    attrs = {k: pcd.point[k].numpy() for k in pcd.point if k != "positions"}
-    finite = np.all(np.isfinite(pts), axis=1)
-    if not finite.all():
-        if not finite.any():
-            raise InputError(f"{what}: every point is NaN or infinite", path)
-        pts = pts[finite]
-        attrs = {k: v[finite] for k, v in attrs.items()}
-        attrs["_dropped_nonfinite"] = np.array([int((~finite).sum())])
-    if len(pts) < min_points:
-        raise InputError(f"{what} has only {len(pts)} points (need at least {min_points})", path)
-    return pts, attrs
+    return ply.read_cloud(path, what, min_points)

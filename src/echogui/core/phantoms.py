@@ -62,8 +62,8 @@ def _read_json(path: Path) -> dict:
         data = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise InputError("file not found", path) from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"not readable JSON ({exc})", path) from None
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:  # ValueError: JSON errors, huge ints
+        raise InputError(f"not readable JSON ({type(exc).__name__})", path) from None
     if not isinstance(data, dict):
         raise InputError("expected a JSON object", path)
     return data
@@ -82,19 +82,10 @@ def _vector(meta: dict, key: str, path: Path, shape=(3,)) -> np.ndarray:
 
 
 def _read_mesh(path: Path) -> Mesh:
-    import open3d as o3d
+    from echogui.core.ply import read_mesh  # the one PLY reader (checks sizes, indices, values)
 
-    if not path.is_file():
-        raise InputError("file not found", path)
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        mesh = o3d.io.read_triangle_mesh(str(path))
-    v = np.asarray(mesh.vertices, dtype=np.float64)
-    f = np.asarray(mesh.triangles)
-    if len(v) == 0 or len(f) == 0:
-        raise InputError("not a readable triangle-mesh PLY (no vertices or faces)", path)
-    if f.min() < 0 or f.max() >= len(v) or not np.all(np.isfinite(v)):
-        raise InputError("mesh has invalid face indices or non-finite vertices", path)
-    return Mesh(v, f.astype(np.int32))
+    v, f = read_mesh(path, "triangle-mesh PLY")
+    return Mesh(v, f)
 
 
 def list_phantoms(directory: Path | None = None) -> list[str]:
@@ -110,7 +101,10 @@ def load_phantom(name: str, directory: Path | None = None) -> Phantom:
         known = ", ".join(list_phantoms(d)) or "none"
         raise InputError(f"no phantom named {name!r} (known: {known})", json_path)
     meta = _read_json(json_path)
-    mesh = _read_mesh(d / str(meta.get("mesh_file", f"{name}.ply")))
+    mesh_file = meta.get("mesh_file", f"{name}.ply")
+    if not isinstance(mesh_file, str) or Path(mesh_file).name != mesh_file or mesh_file in ("", ".", ".."):
+        raise InputError("'mesh_file' must be a file name beside the phantom", json_path)
+    mesh = _read_mesh(d / mesh_file)
     normal = _vector(meta, "pmi_normal", json_path)
     if not np.isclose(np.linalg.norm(normal), 1.0, atol=1e-4):
         raise InputError("'pmi_normal' is not a unit vector", json_path)
@@ -147,20 +141,21 @@ def load_board(path: Path | None = None) -> Mesh:
 def load_template(kind: TemplateKind, directory: Path | None = None) -> Template:
     if kind not in ("male", "female"):
         raise InputError(f"template kind must be 'male' or 'female', not {kind!r}")
-    import open3d as o3d
+    from echogui.core.ply import read_cloud
 
     d = paths.TEMPLATES_DIR if directory is None else Path(directory)
     json_path = d / f"{kind}.json"
     meta = _read_json(json_path)
-    ply = d / str(meta.get("points_file", f"{kind}.ply"))
+    name = meta.get("points_file", f"{kind}.ply")
+    if not isinstance(name, str) or Path(name).name != name or name in ("", ".", ".."):
+        raise InputError("'points_file' must be a file name beside the template", json_path)
+    ply = d / name
     if not ply.is_file():
         raise InputError("file not found", ply)
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        cloud = o3d.io.read_point_cloud(str(ply))
-    points = np.asarray(cloud.points, dtype=np.float64)
-    if len(points) == 0 or not np.all(np.isfinite(points)):
-        raise InputError("not a readable point-cloud PLY (no finite points)", ply)
-    normals = np.asarray(cloud.normals, dtype=np.float64) if cloud.has_normals() else np.zeros((0, 3))
+    points, attrs = read_cloud(ply, "template point cloud")
+    if "_dropped_nonfinite" in attrs:
+        raise InputError("template point cloud has NaN or infinite points", ply)
+    normals = attrs.get("normals", np.zeros((0, 3)))
     sources = meta.get("source_phantoms")
     if not isinstance(sources, list) or not all(isinstance(s, str) for s in sources):
         raise InputError("'source_phantoms' must be a list of phantom names", json_path)

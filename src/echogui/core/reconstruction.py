@@ -25,6 +25,12 @@ class ReconstructionParams:
     # LiDAR timestamps are taken on arrival at the host; a sample was measured this long
     # before its timestamp says (serial transfer + USB latency). Subtracted before lookup.
     latency_s: float = 0.0
+    # A LiDAR sample between two robot states further apart than this has no pose worth
+    # interpolating (the arm may have stopped or turned in between): it is dropped. At 500 Hz
+    # states are 2 ms apart; a loaded host skips some ticks. Many such samples mean the
+    # capture lost its robot stream: refused rather than mapped with invented poses.
+    max_robot_gap_s: float = 0.1
+    max_gap_fraction: float = 0.05
 
 
 @dataclass
@@ -55,7 +61,17 @@ def reconstruct(sweeps: dict, T_C_L: np.ndarray, params: ReconstructionParams = 
     keep = has_return & in_sector
     idx = np.flatnonzero(keep)
 
-    T_B_C, in_time = geometry.interpolate_poses(t[idx], sweeps["robot_t"], sweeps["robot_tcp_poses"])
+    robot_t = np.asarray(sweeps["robot_t"], dtype=float)
+    T_B_C, in_time = geometry.interpolate_poses(t[idx], robot_t, sweeps["robot_tcp_poses"])
+    j = np.clip(np.searchsorted(robot_t, t[idx], side="right"), 1, max(robot_t.size - 1, 1))
+    gap = robot_t[j] - robot_t[j - 1] if robot_t.size > 1 else np.full(idx.size, np.inf)
+    in_gap = in_time & (gap > params.max_robot_gap_s)
+    n_timed = int(in_time.sum())
+    if n_timed and in_gap.sum() > params.max_gap_fraction * n_timed:
+        raise InputError(f"the robot state stream has gaps of up to {gap[in_gap].max():.2f} s under "
+                         f"{100.0 * in_gap.sum() / n_timed:.0f} % of the LiDAR samples (states more than "
+                         f"{params.max_robot_gap_s:g} s apart): their poses are unknown; sweep again")
+    in_time &= ~in_gap
     idx = idx[in_time]
     T_B_C = T_B_C[in_time]
 
@@ -66,7 +82,8 @@ def reconstruct(sweeps: dict, T_C_L: np.ndarray, params: ReconstructionParams = 
         "samples": int(n_total),
         "no_return": int((~has_return).sum()),
         "outside_sector": int((has_return & ~in_sector).sum()),
-        "outside_robot_time": int((~in_time).sum()),
+        "outside_robot_time": int((~in_time).sum() - in_gap.sum()),
+        "in_robot_gap": int(in_gap.sum()),
         "points": int(idx.size),
     }
     return RawCloud(points, sweep[idx].astype(np.int8), t[idx], angle[idx], rng[idx], counts)

@@ -16,13 +16,22 @@ Layout (file names fixed so outside tools can find them)::
 Every write is atomic (temporary file, then rename) and the manifest is rewritten after
 the file it describes, so a crash leaves either the old or the new state, never half.
 Captured data is saved before anything is computed from it (architecture rule).
-`Session.open` validates every file it lists and says what is wrong with which file.
+`Session.open` validates every file it lists and says what is wrong with which file: the
+manifest's own structure, that each listed file is a regular file inside the folder (not
+a symlink) with the sha256 the manifest recorded (a missing checksum is a problem, never a
+skipped check), and its content (a pose with a NaN point or a zero normal does not open).
+`Session.batch()` makes several saves one change (reprocess: all of it or none of it);
+`Session.export_files()` is what an export may copy: the listed files, nothing else.
 """
 
 from __future__ import annotations
 
 import datetime as _dt
 import hashlib
+import os
+import re
+import stat
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -46,6 +55,9 @@ FILES = {
 LOG_FILE = "log.txt"
 POSE_KEYS = ("probe_point_m", "probe_normal", "probe_pose", "template", "scale", "fitness",
              "inlier_rmse_m", "converged", "elapsed_s")
+MANIFEST = "session.json"
+_SHA256 = re.compile(r"[0-9a-f]{64}")
+MAX_POINT_M = 100.0  # a probe point or marker this far from the robot base is not in the work cell
 
 
 def utc_now() -> str:
@@ -65,6 +77,10 @@ class Session:
     path: Path
     manifest: dict
     problems: list[str] = field(default_factory=list)  # filled by open(strict=False)
+    _staged: dict | None = field(default=None, repr=False)  # tmp -> final while in batch()
+    # Entries open(strict=False) left out: written back with the manifest, so a later save
+    # does not make the session forget a file it only could not read today.
+    _set_aside: dict = field(default_factory=dict, repr=False)
 
     # -- creating and opening -------------------------------------------------------------
 
@@ -119,6 +135,7 @@ class Session:
         files = manifest.get("files")
         if not isinstance(files, dict):
             raise InputError("manifest has no 'files' table", path / "session.json")
+        _check_manifest(manifest, path / MANIFEST)
         s = cls(path, manifest)
         for kind in list(files):
             try:
@@ -127,7 +144,7 @@ class Session:
                 if strict:
                     raise
                 s.problems.append(str(exc))
-                files.pop(kind)
+                s._set_aside[kind] = files.pop(kind)
         return s
 
     # -- reading ---------------------------------------------------------------------------
@@ -183,33 +200,83 @@ class Session:
     def save_calibration(self, result) -> Path:
         from echogui.core.calibration import save_calibration
 
-        p = self.file("calibration")
-        save_calibration(p, result)
+        save_calibration(self._target("calibration"), result)
         return self._record("calibration", overall_rms_m=float(result.overall_rms_m))
 
     def save_raw_cloud(self, cloud) -> Path:
         from echogui.core.reconstruction import write_raw_cloud
 
-        write_raw_cloud(self.file("raw_cloud"), cloud)
+        write_raw_cloud(self._target("raw_cloud"), cloud)
         return self._record("raw_cloud", points=len(cloud))
 
     def save_clean_cloud(self, points: np.ndarray, normals: np.ndarray | None = None) -> Path:
-        io.write_cloud_ply(self.file("clean_cloud"), points, normals)
+        io.write_cloud_ply(self._target("clean_cloud"), points, normals)
         return self._record("clean_cloud", points=int(len(points)))
 
     def save_pose(self, pose: dict, params: dict | None = None) -> Path:
-        io.write_json_atomic(self.file("pose"), pose)
+        io.write_json_atomic(self._target("pose"), pose)
         return self._record("pose", converged=bool(pose.get("converged", False)), params=params or {})
 
     def save_marker(self, marker_m) -> Path:
         data = {"marker_m": None if marker_m is None else [float(v) for v in marker_m],
                 "picked_utc": utc_now()}
-        io.write_json_atomic(self.file("marker"), data)
+        io.write_json_atomic(self._target("marker"), data)
         return self._record("marker")
 
     def log_event(self, message: str, **fields) -> None:
         self.manifest["events"].append({"utc": utc_now(), "message": message, **io.to_jsonable(fields)})
-        self._write_manifest()
+        if self._staged is None:
+            self._write_manifest()
+
+    @contextmanager
+    def batch(self):
+        """Saves inside this block become one change: each file is written beside its final
+        name, and only when the block ends without an error are they all renamed into place
+        and the manifest written once. An error anywhere leaves the session as it was."""
+        if self._staged is not None:
+            yield self
+            return
+        before = {"files": {k: dict(v) for k, v in self.manifest["files"].items()},
+                  "events": list(self.manifest["events"])}
+        self._staged = {}
+        try:
+            yield self
+            for tmp, final in self._staged.items():
+                os.replace(tmp, final)
+            staged, self._staged = self._staged, None
+            self._write_manifest()
+        except BaseException:
+            for tmp in self._staged or {}:
+                try:
+                    os.unlink(tmp)
+                except FileNotFoundError:
+                    pass
+            self._staged = None
+            self.manifest.update(before)
+            raise
+
+    def export_files(self) -> list[Path]:
+        """The files an export may copy: the manifest, the log, and every listed file that
+        is a regular file of this folder (no symlink, nothing outside), by validation."""
+        out = []
+        for p in [self.path / MANIFEST, self.log_file] + [self.file(k) for k in FILES if self.has(k)]:
+            try:
+                st = os.lstat(p)
+            except FileNotFoundError:
+                continue
+            if stat.S_ISREG(st.st_mode) and p.resolve().parent == self.path.resolve():
+                out.append(p)
+        return out
+
+    def copy_to(self, dest: str | Path) -> Path:
+        """Copy the session's files (export_files) into a new folder `dest`."""
+        import shutil
+
+        dest = Path(dest)
+        dest.mkdir(parents=True, exist_ok=False)
+        for p in self.export_files():
+            shutil.copyfile(p, dest / p.name)
+        return dest
 
     # -- summary ----------------------------------------------------------------------------
 
@@ -243,29 +310,51 @@ class Session:
 
     # -- internals --------------------------------------------------------------------------
 
+    def _target(self, kind: str) -> Path:
+        """Where a save of `kind` writes: the file itself, or inside batch() a hidden name
+        beside it that the batch renames at its end."""
+        if self._staged is None:
+            return self.file(kind)
+        tmp = self.path / f".{FILES[kind]}.batch{Path(FILES[kind]).suffix}"
+        self._staged[tmp] = self.file(kind)
+        return tmp
+
     def _save_npz(self, kind: str, arrays: dict, **info) -> Path:
-        io.save_npz_atomic(self.file(kind), **arrays)
+        io.save_npz_atomic(self._target(kind), **arrays)
         n = {k: int(np.asarray(v).shape[0]) for k, v in arrays.items() if np.asarray(v).ndim}
         return self._record(kind, samples=max(n.values(), default=0), **info)
 
     def _record(self, kind: str, **info) -> Path:
         p = self.file(kind)
+        staged = {v: k for k, v in (self._staged or {}).items()}
         self.manifest["files"][kind] = {"file": FILES[kind], "saved_utc": utc_now(),
-                                        "sha256": _sha256(p), **io.to_jsonable(info)}
-        self._write_manifest()
+                                        "sha256": _sha256(staged.get(p, p)), **io.to_jsonable(info)}
+        if self._staged is None:
+            self._write_manifest()
         return p
 
     def _write_manifest(self) -> None:
-        io.write_json_atomic(self.path / "session.json", self.manifest)
+        files = {**{k: v for k, v in self._set_aside.items() if k not in self.manifest["files"]},
+                 **self.manifest["files"]}
+        io.write_json_atomic(self.path / MANIFEST, {**self.manifest, "files": files})
 
     def _validate(self, kind: str) -> None:
         if kind not in FILES:
             raise InputError(f"manifest lists an unknown file kind {kind!r}", self.path / "session.json")
         p = self.file(kind)
-        if not p.is_file():
-            raise InputError(f"listed in the manifest as {kind} but missing", p)
-        want = self.manifest["files"][kind].get("sha256")
-        if want and _sha256(p) != want:
+        try:
+            st = os.lstat(p)
+        except FileNotFoundError:
+            raise InputError(f"listed in the manifest as {kind} but missing", p) from None
+        if stat.S_ISLNK(st.st_mode):
+            raise InputError(f"{kind} is a symbolic link (a session holds its own files)", p)
+        if not stat.S_ISREG(st.st_mode):
+            raise InputError(f"{kind} is not a regular file", p)
+        entry = self.manifest["files"][kind]
+        want = entry.get("sha256")
+        if not isinstance(want, str) or not _SHA256.fullmatch(want):
+            raise InputError(f"the manifest has no valid sha256 for {kind}: its integrity cannot be checked", p)
+        if _sha256(p) != want:
             raise InputError(f"{kind} file changed or is corrupt (checksum differs from the manifest)", p)
         if kind == "calibration_capture":
             io.load_calibration_capture(p)
@@ -276,12 +365,67 @@ class Session:
         elif kind in ("raw_cloud", "clean_cloud"):
             io.read_cloud_ply(p, what=kind.replace("_", " "))
         elif kind == "pose":
-            pose = io.read_json(p, what="pose")
-            missing = [k for k in POSE_KEYS if k not in pose]
-            if missing:
-                raise InputError(f"pose is missing {', '.join(missing)}", p)
+            check_pose(io.read_json(p, what="pose"), p)
         elif kind == "marker":
-            io.read_json(p, what="marker")
+            m = io.read_json(p, what="marker")
+            if m.get("marker_m") is not None:
+                _vector(m, "marker_m", p, "marker")
+
+
+def _check_manifest(manifest: dict, path: Path) -> None:
+    """The manifest's own fields have the types the app reads them as (InputError)."""
+    for key in ("name", "created_utc", "app_version"):
+        io.typed(manifest, key, "str", path)
+    io.typed(manifest, "meta", "dict", path)
+    events = io.typed(manifest, "events", "list", path, default=None)
+    if events is None:
+        manifest["events"] = []
+    elif not all(isinstance(e, dict) for e in events):
+        raise InputError("'events' must be a list of objects", path)
+    for kind, entry in manifest["files"].items():
+        if not isinstance(entry, dict):
+            raise InputError(f"the manifest entry for {kind!r} must be an object, not {type(entry).__name__}",
+                             path)
+        if kind in FILES and entry.get("file", FILES[kind]) != FILES[kind]:
+            raise InputError(f"the manifest names {entry.get('file')!r} for {kind}; a session keeps it in "
+                             f"{FILES[kind]}", path)
+
+
+def _vector(d: dict, key: str, path, what: str, shape=(3,)) -> np.ndarray:
+    try:
+        v = np.asarray(d[key], dtype=float)
+    except (KeyError, TypeError, ValueError, OverflowError):
+        raise InputError(f"{what} has no numeric '{key}'", path) from None
+    if v.shape != shape or not np.all(np.isfinite(v)):
+        raise InputError(f"{what}: '{key}' must be {' x '.join(map(str, shape))} finite numbers", path)
+    return v
+
+
+def check_pose(pose: dict, path) -> None:
+    """A POSE.json a session may show or move to: the contract keys, a finite probe point in
+    the work cell, a unit normal, a rigid probe pose, typed fields."""
+    missing = [k for k in POSE_KEYS if k not in pose]
+    if missing:
+        raise InputError(f"pose is missing {', '.join(missing)}", path)
+    point = _vector(pose, "probe_point_m", path, "pose")
+    if np.abs(point).max() > MAX_POINT_M:
+        raise InputError(f"pose: the probe point is {np.abs(point).max():.3g} m from the robot base", path)
+    normal = _vector(pose, "probe_normal", path, "pose")
+    if abs(np.linalg.norm(normal) - 1.0) > 1e-3:
+        raise InputError(f"pose: 'probe_normal' is not a unit vector (length {np.linalg.norm(normal):.3g})", path)
+    T = _vector(pose, "probe_pose", path, "pose", (4, 4))
+    R = T[:3, :3]
+    if (np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0
+            or np.abs(T[3] - (0, 0, 0, 1)).max() > 1e-9):
+        raise InputError("pose: 'probe_pose' is not a rigid transform", path)
+    if not isinstance(pose["converged"], bool):
+        raise InputError("pose: 'converged' must be true or false", path)
+    if not isinstance(pose["template"], str):
+        raise InputError("pose: 'template' must be a string", path)
+    for key in ("scale", "fitness", "inlier_rmse_m", "elapsed_s"):
+        v = pose[key]
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))):
+            raise InputError(f"pose: '{key}' must be a number", path)
 
 
 def _safe(name: str) -> str:

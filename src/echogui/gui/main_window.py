@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import shutil
 from functools import partial
 from pathlib import Path
 
@@ -445,8 +444,10 @@ class MainWindow(QMainWindow):
 
 
 def _copy_session(src: Path, dest: Path, ctx) -> Path:
-    shutil.copytree(src, dest)
-    return dest
+    from echogui.core.session import Session
+
+    # Only the session's own listed files: a symlink in the folder is never followed out.
+    return Session.open(src, strict=False).copy_to(dest)
 
 
 def _nominal_T_C_L():

@@ -93,15 +93,17 @@ class CalibrationResult:
         err = np.abs(R.T @ R - np.eye(3)).max()
         if err > 1e-6 or np.linalg.det(R) < 0 or np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-9:
             raise InputError(f"'T_C_L' is not a rigid transform (rotation error {err:.2g})", path)
+        _check_plausible(d, T, path)
         per_pose = d["per_pose_rms_m"]
         if not isinstance(per_pose, list) or any(
                 v is not None and not (isinstance(v, (int, float)) and math.isfinite(v)) for v in per_pose):
             raise InputError("'per_pose_rms_m' must be a list of numbers (null for unused poses)", path)
+        _check_optional(d, path)
         residuals = np.asarray(d.get("residuals_m", []), dtype=float)
         if residuals.size and not np.all(np.isfinite(residuals)):
             raise InputError("'residuals_m' contains NaN or infinite values", path)
         for k in ("n_poses_used", "n_inliers"):
-            if not isinstance(d[k], int) or d[k] < 0:
+            if not isinstance(d[k], int) or isinstance(d[k], bool) or not 0 <= d[k] < 2 ** 63:
                 raise InputError(f"'{k}' must be a non-negative integer", path)
         if not isinstance(d["degeneracy"], dict):
             raise InputError("'degeneracy' must be an object", path)
@@ -146,10 +148,59 @@ class CalibrationResult:
         return text
 
 
+# The LiDAR is mounted on the probe holder: a calibration that puts it farther from the
+# TCP than this is wrong (a file 100 m off once passed `reconstruct`).
+MAX_LIDAR_OFFSET_M = 1.0
+
+
+def _check_plausible(d: dict, T: np.ndarray, path) -> None:
+    """T_C_L within reach of the tool, and the redundant rotvec/translation agreeing with it."""
+    from scipy.spatial.transform import Rotation
+
+    off = float(np.linalg.norm(T[:3, 3]))
+    if off > MAX_LIDAR_OFFSET_M:
+        raise InputError(f"'T_C_L' puts the LiDAR {off:.3g} m from the TCP (more than "
+                         f"{MAX_LIDAR_OFFSET_M:g} m: not a calibration of a tool-mounted LiDAR)", path)
+    t = _array(d, "translation_m", (3,), path)
+    rv = _array(d, "rotvec_rad", (3,), path)
+    dR = (Rotation.from_rotvec(rv).inv() * Rotation.from_matrix(T[:3, :3])).magnitude()
+    if np.abs(t - T[:3, 3]).max() > 1e-6 or dR > 1e-6:
+        raise InputError("'translation_m' / 'rotvec_rad' disagree with 'T_C_L' (an edited file?)", path)
+
+
+def _check_optional(d: dict, path) -> None:
+    """The report's optional fields, when present, have the types the app reads them as."""
+    from echogui.core.io import typed
+
+    typed(d, "created_utc", "str", path)
+    for key in ("residuals_m",):
+        typed(d, key, "numbers", path)
+    for key in ("residual_pose", "pose_inliers", "outlier_poses"):
+        typed(d, key, "ints", path)
+    used = typed(d, "pose_used", "list", path, default=[])
+    if not all(isinstance(v, bool) for v in used):
+        raise InputError("'pose_used' must be a list of true/false", path)
+    details = typed(d, "outlier_details", "list", path, default=[])
+    if not all(isinstance(o, dict) for o in details):
+        raise InputError("'outlier_details' must be a list of objects", path)
+    for key in ("solver", "params"):
+        typed(d, key, "dict", path)
+    cov = d.get("covariance_rot_trans")
+    if cov is not None:
+        try:
+            c = np.asarray(cov, dtype=float)
+        except (TypeError, ValueError):
+            raise InputError("'covariance_rot_trans' must be a 6x6 array of numbers", path) from None
+        if c.shape != (6, 6):
+            raise InputError("'covariance_rot_trans' must be a 6x6 array of numbers", path)
+    if len(d.get("residual_pose", [])) != len(d.get("residuals_m", [])):
+        raise InputError("'residual_pose' and 'residuals_m' differ in length", path)
+
+
 def _array(d: dict, key: str, shape: tuple, path) -> np.ndarray:
     try:
         a = np.asarray(d[key], dtype=float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise InputError(f"'{key}' must be numeric", path) from None
     if a.shape != shape:
         raise InputError(f"'{key}' has shape {a.shape}, expected {shape}", path)

@@ -105,11 +105,12 @@ class CalibratePage(Page):
         ok_last = bool(last) and Path(last).is_file() and optional_import("echogui.core.calibration") is not None
         self.reuse_button.setEnabled(ok_last and not busy)
         if ok_last:
-            try:
-                import json
+            from echogui.core.errors import InputError
+            from echogui.core.io import read_json
 
-                created = json.loads(Path(last).read_text()).get("created_utc")
-            except (OSError, ValueError):
+            try:  # the one JSON reader: a list, a huge int or deep nesting is just "unknown age"
+                created = read_json(last, "calibration file").get("created_utc")
+            except InputError:
                 created = None
             self.last_label.setText(f"Last valid calibration: {last} ({age_text(created)})")
         else:
