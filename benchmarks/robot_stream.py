@@ -3,8 +3,9 @@
     .venv/bin/python benchmarks/robot_stream.py [--seconds 10] [--host 127.0.9.9] [--configs ...]
 
 Starts the simulated controller in a child process, then for each configuration runs a fresh
-"app" process that connects URRobot (real ur_rtde for commands) and measures (a) its CPU
-(time.process_time delta over the window, all threads, C++ ones included) while the 500 Hz
+"app" process that connects URRobot (real ur_rtde for commands, in URRobot's command child
+process) and measures (a) its CPU (time.process_time delta over the window, all threads, C++
+ones included, plus the command child's from /proc) while the 500 Hz
 state stream fills the history — target < 5 % of a core — and, separately, the CPU of our
 state reader thread and its wake-ups per second; (b) samples received per second, and the
 gaps in the controller timestamps (ticks the driver never saw: on the "rtde" stream every
@@ -25,6 +26,7 @@ control client it replaced (issue #5: 4.4–9.6 % then).
 import argparse
 import inspect
 import json
+import os
 import subprocess
 import sys
 import time
@@ -61,6 +63,16 @@ def _thread_cpu_s(tid) -> float:
         return float("nan")
 
 
+def _process_cpu_s(pid) -> float:
+    """CPU seconds (user + system) of another process (Linux /proc); nan elsewhere."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return float("nan")
+
+
 def child(cfg: str, host: str, seconds: float) -> dict:
     c = _parse(cfg)
     if c["stream"] == "only":
@@ -88,11 +100,15 @@ def child(cfg: str, host: str, seconds: float) -> dict:
     def blocks():
         return rob._stream.blocks if rob._stream is not None else float("nan")
 
+    ctl = rob._control.pid  # ur_rtde's command clients run in a child process: its CPU is the app's too
     n0, c0, w0, r0, b0 = rob.samples_received, time.process_time(), time.monotonic(), _thread_cpu_s(tid), blocks()
+    k0 = _process_cpu_s(ctl)
     time.sleep(seconds)
     n1, c1, w1, r1, b1 = rob.samples_received, time.process_time(), time.monotonic(), _thread_cpu_s(tid), blocks()
+    k1 = _process_cpu_s(ctl)
     t, _ = rob.history.window(w0 - 0.01, w1)
-    out = {"cfg": cfg, "cpu_pct": 100 * (c1 - c0) / (w1 - w0), "reader_pct": 100 * (r1 - r0) / (w1 - w0),
+    out = {"cfg": cfg, "cpu_pct": 100 * (c1 - c0 + k1 - k0) / (w1 - w0), "ctl_pct": 100 * (k1 - k0) / (w1 - w0),
+           "reader_pct": 100 * (r1 - r0) / (w1 - w0),
            "wakes": (b1 - b0) / (w1 - w0), "rate": (n1 - n0) / (w1 - w0), "gaps": _gaps(t),
            "ticks": round((t[-1] - t[0]) / 0.002) + 1}
     # What the batching costs in freshness: the age of state() at random moments, and how
@@ -121,7 +137,7 @@ def child(cfg: str, host: str, seconds: float) -> dict:
     rt = []
     for _ in range(20):
         t0 = time.perf_counter()
-        rob._rtde_c.getForwardKinematics()
+        rob._call("getForwardKinematics")
         rt.append(time.perf_counter() - t0)
     rob.disconnect()
     out.update(lookup_ms=best * 1e3, history=len(rob.history), valid_pct=100 * valid.mean(),
@@ -151,7 +167,7 @@ def main():
             rows.append(json.loads(p.stdout.strip().splitlines()[-1]))
     print(f"app-process CPU over {a.seconds:.0f} s with the simulated controller in another process "
           f"(target < 5 % of one core)")
-    print(f"{'configuration':40s} {'CPU %':>6s} {'reader':>6s} {'wakes/s':>7s} {'samples/s':>9s} "
+    print(f"{'configuration':40s} {'CPU %':>6s} {'ctl %':>6s} {'reader':>6s} {'wakes/s':>7s} {'samples/s':>9s} "
           f"{'missed/ticks':>13s} {'lookup ms':>9s} {'FK rt ms':>8s} {'age ms':>11s} {'sync ms':>7s}")
 
     def col(r, key, w, fmt=".1f"):
@@ -159,12 +175,12 @@ def main():
 
     for r in rows:
         age = f"{r['age_ms']:5.1f}/{r['age_max_ms']:<5.1f}" if "age_ms" in r else f"{'-':>11s}"
-        print(f"{r['cfg']:40s} {r['cpu_pct']:6.2f} {col(r, 'reader_pct', 6, '.2f')} {col(r, 'wakes', 7, '.0f')} "
+        print(f"{r['cfg']:40s} {r['cpu_pct']:6.2f} {col(r, 'ctl_pct', 6, '.2f')} {col(r, 'reader_pct', 6, '.2f')} {col(r, 'wakes', 7, '.0f')} "
               f"{r['rate']:9.0f} "
               f"{r['gaps']:6d}/{r['ticks']:<6d} {col(r, 'lookup_ms', 9)} {col(r, 'fk_ms', 8)} {age} "
               f"{col(r, 'sync_ms', 7)}")
-    print("CPU: whole app process; reader: our state thread alone (the rest is mostly ur_rtde's control receive "
-          "thread); wakes/s: its reads (blocks of packages; ur_rtde fallback: -). missed: controller ticks absent "
+    print("CPU: whole app process plus the ur_rtde command child; ctl: that child alone (ur_rtde's control "
+          "receive thread, mostly); reader: our state thread alone; wakes/s: its reads (blocks of packages; ur_rtde fallback: -). missed: controller ticks absent "
           "from the history (the loaded simulator skips ticks; every package it sent is there). lookup: 100000 "
           "interpolated poses from the history (best of 7; target <= 20 ms). FK rt: median getForwardKinematics "
           "round trip. age: state() age, median/max of 40 random reads. sync: median wait_for_sample(now + 2 ms)")

@@ -1,5 +1,5 @@
-"""UR5e driver: commands through the real ur_rtde clients, state through our own RTDE stream
-(same code path for the simulated controller).
+"""UR5e driver: commands through the real ur_rtde clients in a child process, state through
+our own RTDE stream in this process (same code path for the simulated controller).
 
 - Connect: the ur_rtde constructors hold the GIL while connecting and block without a
   deadline on a peer that accepts but never answers, so we first probe the three ports
@@ -20,6 +20,18 @@
   goes into a `PoseHistory` on the controller clock, mapped to host monotonic time by the
   running minimum of (host − robot) (a sample arrives after it was taken; the newest sample
   of a batch arrived just before the read, so the bound stays as tight as per package).
+- Commands: RTDEControlInterface and DashboardClient live in a child process
+  (`control_process`), reached over a JSON-lines channel: ur_rtde's control client can
+  abort its whole process (its reconnect thread meeting a reset peer), and there that is a
+  robot fault — RobotDisconnected naming how the child ended — not the end of the app and
+  its session. When the child ends unasked, the driver also sends the dashboard `stop` on a
+  plain socket of its own, so a motion in flight halts (the program stops) even though
+  the client that started it is gone. A command round trip costs ~0.3 ms of CPU in the
+  child (a cache-cold interpreter wake-up), so `wait()` asks for the motion's progress
+  word every 20 ms: the end of a motion is seen up to 20 ms later than in-process, faults
+  at once (they come from the state stream). Measured during a 10 s moveL on the loaded
+  2-core host: app 1.7 % + child 2.0 % of a core (in-process at 4 ms polls: 3.2 %); idle
+  with the state stream: 2.25 % together (benchmarks/robot_stream.py).
 - Command side CPU: RTDEControlInterface's receive thread polls (`available()`, then
   `sleep_for(100 µs)`; only after 21 empty polls does it block in a read). It only has to
   see the command hand-shake registers, runtime state and safety bits, so it subscribes at
@@ -43,15 +55,14 @@
 
 from __future__ import annotations
 
-import ctypes
 import socket
-import sys
 import threading
 import time
 
 import numpy as np
 
 from echogui.core.geometry import pose_vector_to_T
+from echogui.devices.robot.control_process import ControlClient
 from echogui.devices.robot.errors import (EmergencyStop, MotionFailed, MotionRejected, ProtectiveStop,
                                           RobotConnectionError, RobotDisconnected, RobotError)
 from echogui.devices.robot.rtde_stream import STATE_VARIABLES, RTDEStateStream
@@ -68,21 +79,22 @@ START_TOLERANCE_M = 0.002
 START_TOLERANCE_RAD = 0.01
 STATE_STREAMS = ("rtde", "ur_rtde")
 _SAMPLE_PERIOD_S = 0.002  # 500 Hz
-_PR_SET_TIMERSLACK = 29
+_WAIT_POLL_S = 0.02  # a round trip to the command child costs ~0.3 ms of CPU there
 # Any of these set (or safety mode ≠ NORMAL) sends a block through the detailed fault checks.
 _STOP_BITS = (1 << SAFETY_BIT_PROTECTIVE_STOP | 1 << SAFETY_BIT_ESTOP | 1 << SAFETY_BIT_ROBOT_ESTOP
               | 1 << SAFETY_BIT_SYSTEM_ESTOP)
 
 
-def _set_thread_timer_slack(slack_s: float) -> bool:
-    """Timer slack of the calling thread (Linux; inherited by threads it creates). False
-    where unsupported: then ur_rtde just polls at its own rate."""
-    if not sys.platform.startswith("linux") or slack_s <= 0:
-        return False
+def _dashboard_stop(host: str, timeout_s: float = 1.0) -> bool:
+    """Dashboard `stop` over a plain socket: halts the running program (and so the motion)
+    when the client that commanded it is gone. True if the controller answered."""
     try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        return libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(int(slack_s * 1e9)), 0, 0, 0) == 0
-    except (OSError, AttributeError):
+        with socket.create_connection((host, DASHBOARD_PORT), timeout=timeout_s) as s:
+            s.settimeout(timeout_s)
+            s.recv(256)  # the welcome line
+            s.sendall(b"stop\n")
+            return bool(s.recv(256))
+    except OSError:
         return False
 
 
@@ -129,7 +141,8 @@ class URRobot:
         self.control_frequency_hz = control_frequency_hz
         self.control_timer_slack_s = control_timer_slack_s
         self.history = PoseHistory(int(history_s * 500))
-        self._rtde_r = self._rtde_c = self._dash = None
+        self._rtde_r = None
+        self._control: ControlClient | None = None
         self._stream: RTDEStateStream | None = None
         self._poll_thread = None
         self._stop_poll = threading.Event()
@@ -160,37 +173,20 @@ class URRobot:
                                      batch=self.state_batch)
             stream.connect(max(deadline - time.monotonic(), 0.05))
             self._stream = stream
-        result: dict = {}
         want_receive = self.state_stream == "ur_rtde"
-
-        def work():
-            try:
-                import dashboard_client  # noqa: PLC0415 - C++ modules, imported where needed
-                import rtde_control
-                import rtde_receive
-                r = None
-                if want_receive:  # default timer slack: it must not batch (it keeps only the newest package)
-                    r = rtde_receive.RTDEReceiveInterface(self.host, frequency=500.0, variables=_RECEIVE_VARIABLES)
-                # This worker thread ends after construction, so the slack stays with
-                # ur_rtde's control receive thread (and nothing else of ours).
-                _set_thread_timer_slack(self.control_timer_slack_s)
-                c = rtde_control.RTDEControlInterface(self.host, frequency=self.control_frequency_hz,
-                                                      flags=rtde_control.RTDEControlInterface.FLAG_UPLOAD_SCRIPT)
-                d = dashboard_client.DashboardClient(self.host)
-                d.connect()
-                result["ok"] = (r, c, d)
-            except Exception as exc:  # ur_rtde raises RuntimeError with its own text
-                result["error"] = exc
-
-        t = threading.Thread(target=work, name=f"ur-connect-{self.host}", daemon=True)
-        t.start()
-        t.join(max(deadline - time.monotonic(), 0.05))
-        if t.is_alive() or "error" in result:
-            # A constructor still running finishes in its daemon thread and is dropped.
+        r = None
+        if want_receive:  # the fallback receive client stays in this process (it polls at 500 Hz)
+            r = self._connect_receive(max(deadline - time.monotonic(), 0.05), timeout_s)
+        control = ControlClient(self.host, self.control_frequency_hz, self.control_timer_slack_s,
+                                on_exit=self._on_control_exit)
+        try:
+            control.start(max(deadline - time.monotonic(), 0.5))
+        except RobotConnectionError:
             self._close_stream()
-            why = "ur_rtde did not connect within {:.1f} s".format(timeout_s) if t.is_alive() else result["error"]
-            raise RobotConnectionError(f"robot {self.host}: {why}")
-        self._rtde_r, self._rtde_c, self._dash = result["ok"]
+            if r is not None:
+                threading.Thread(target=r.disconnect, daemon=True).start()
+            raise
+        self._rtde_r, self._control = r, control
         self._connected = True  # faults were reset before the stream started; keep what it saw since
         self._last_change_host = time.monotonic()
         if want_receive:
@@ -205,6 +201,44 @@ class URRobot:
         if not got:
             self.disconnect()
             raise RobotConnectionError(f"robot {self.host}: no state received")
+
+    def _connect_receive(self, left_s: float, timeout_s: float):
+        """RTDEReceiveInterface for the fallback stream, built in a worker thread (its
+        constructor holds the GIL and has no deadline of its own)."""
+        result: dict = {}
+
+        def work():
+            try:
+                import rtde_receive  # noqa: PLC0415 - C++ module, imported where needed
+                result["ok"] = rtde_receive.RTDEReceiveInterface(self.host, frequency=500.0,
+                                                                 variables=_RECEIVE_VARIABLES)
+            except Exception as exc:  # ur_rtde raises RuntimeError with its own text
+                result["error"] = exc
+
+        t = threading.Thread(target=work, name=f"ur-connect-{self.host}", daemon=True)
+        t.start()
+        t.join(left_s)
+        if t.is_alive() or "error" in result:
+            self._close_stream()
+            why = f"ur_rtde did not connect within {timeout_s:.1f} s" if t.is_alive() else result["error"]
+            raise RobotConnectionError(f"robot {self.host}: {why}")
+        return result["ok"]
+
+    def _on_control_exit(self, description: str) -> None:
+        """The command child ended without being asked (watcher thread)."""
+        with self._lock:
+            if not isinstance(self._fault, RobotDisconnected):
+                self._fault = RobotDisconnected(f"robot {self.host}: {description}")
+            if self._sample_waiters:
+                self._sample_event.notify_all()
+        if self._motion is not None:
+            _dashboard_stop(self.host)
+
+    def _call(self, method: str, *args, target: str = "control", timeout_s: float = 10.0, **kwargs):
+        c = self._control
+        if c is None:
+            raise RobotDisconnected(f"robot {self.host}: not connected")
+        return c.call(target, method, *args, timeout_s=timeout_s, **kwargs)
 
     def _reset_stream_state(self):
         with self._lock:
@@ -224,27 +258,24 @@ class URRobot:
             self._poll_thread.join(timeout=2.0)
             self._poll_thread = None
         self._close_stream()
-        objs = (self._rtde_c, self._rtde_r, self._dash)
+        control, receive = self._control, self._rtde_r
         healthy = self._connected and not isinstance(self.fault(), RobotDisconnected)
-
-        def close_all():
-            for obj in objs:
-                if obj is None:
-                    continue
-                try:
-                    if obj is objs[0] and healthy and obj.isConnected():
-                        obj.stopScript()
-                    obj.disconnect()
-                except Exception:  # already gone; nothing useful to report on teardown
-                    pass
-
-        # ur_rtde's own reconnect thread can block its disconnect() (it waits for a first
-        # state without a deadline), so teardown runs in a daemon thread with a timeout.
-        t = threading.Thread(target=close_all, name=f"ur-close-{self.host}", daemon=True)
-        t.start()
-        t.join(timeout=3.0)
-        self._rtde_r = self._rtde_c = self._dash = None
+        self._control = self._rtde_r = None
         self._connected = False
+        if control is not None:
+            if healthy and control.alive():
+                try:
+                    if control.call("control", "isConnected", timeout_s=2.0):
+                        control.call("control", "stopScript", timeout_s=2.0)
+                except RobotError:
+                    pass  # already gone; nothing useful to report on teardown
+            control.close()
+        if receive is not None:
+            # ur_rtde's own reconnect thread can block its disconnect() (it waits for a
+            # first state without a deadline): a daemon thread with a timeout.
+            t = threading.Thread(target=receive.disconnect, name=f"ur-close-{self.host}", daemon=True)
+            t.start()
+            t.join(timeout=3.0)
 
     def is_connected(self) -> bool:
         age = time.monotonic() - self._last_change_host
@@ -419,7 +450,7 @@ class URRobot:
             verify_approved(motion)
         except SafetyViolation as exc:
             raise MotionRejected(str(exc)) from None
-        if self._rtde_c is None:
+        if self._control is None:
             raise RobotDisconnected(f"robot {self.host}: not connected")
         self._raise_fault()
         st = self.state()
@@ -431,14 +462,17 @@ class URRobot:
             dq = float(np.max(np.abs(st.q - motion.q_from)))
             if dq > START_TOLERANCE_RAD:
                 raise MotionRejected(f"approved joint path starts {np.degrees(dq):.2f} deg from the current joints")
-        c = self._rtde_c
-        op_before = c.getAsyncOperationProgressEx().operationId()
+        op_before = self._call("async_status")[1]
+        with self._lock:  # a child that dies from here on is a fault of this motion
+            self._motion = motion
         if motion.kind == "linear":
             from echogui.core.geometry import T_to_pose_vector  # noqa: PLC0415
-            ok = c.moveL(T_to_pose_vector(motion.T_to).tolist(), motion.speed, motion.acc, asynchronous=True)
+            ok = self._call("moveL", T_to_pose_vector(motion.T_to).tolist(), motion.speed, motion.acc,
+                            asynchronous=True)
         else:
-            ok = c.moveJ(motion.q_to.tolist(), motion.speed, motion.acc, asynchronous=True)
+            ok = self._call("moveJ", motion.q_to.tolist(), motion.speed, motion.acc, asynchronous=True)
         if not ok:
+            self._motion = None
             self._sync_state()  # a refusal because of a stop: report the stop
             self._raise_fault()
             raise MotionFailed(f"robot {self.host}: controller refused the motion")
@@ -448,8 +482,7 @@ class URRobot:
             self._motion_seen_running = True
 
     def _async_running(self) -> bool:
-        status = self._rtde_c.getAsyncOperationProgressEx()
-        return bool(status.isAsyncOperationRunning())
+        return bool(self._call("async_status")[0])
 
     def progress(self) -> float:
         """Fraction of the current motion done (0..1), from the measured pose along the
@@ -488,7 +521,7 @@ class URRobot:
                 return True
             if time.monotonic() >= deadline:
                 return False
-            time.sleep(0.004)
+            time.sleep(_WAIT_POLL_S)
 
     def _sync_state(self):
         """The control and state streams are separate connections: after the control side
@@ -501,14 +534,19 @@ class URRobot:
 
     def stop(self, deceleration: float | None = None) -> None:
         """Stop the current motion along its path (stopL for linear, stopJ for joint)."""
-        c = self._rtde_c
-        if c is None:
+        if self._control is None:
             return
         m = self._motion
-        if m is not None and m.kind == "joint":
-            c.stopJ(a=deceleration or 2.0, asynchronous=False)
-        else:
-            c.stopL(a=deceleration or 10.0, asynchronous=False)
+        try:
+            if m is not None and m.kind == "joint":
+                self._call("stopJ", a=deceleration or 2.0, asynchronous=False)
+            else:
+                self._call("stopL", a=deceleration or 10.0, asynchronous=False)
+        except RobotDisconnected:
+            # The command child is gone: stop the program, which halts the arm, another way.
+            _dashboard_stop(self.host)
+            self._motion = None
+            raise
         self._motion = None
         self._sync_state()
 
@@ -516,21 +554,23 @@ class URRobot:
     def recover_protective_stop(self, timeout_s: float = 5.0) -> None:
         """Dashboard `unlock protective stop`, close the popup, re-upload the control script
         and wait until it runs again."""
-        if self._dash is None:
+        if self._control is None:
             raise RobotDisconnected(f"robot {self.host}: not connected")
         f = self.fault()
-        if isinstance(f, EmergencyStop):
+        if isinstance(f, (EmergencyStop, RobotDisconnected)):
             raise f
         try:
-            self._dash.closeSafetyPopup()
-            self._dash.unlockProtectiveStop()
-        except Exception as exc:
+            self._call("closeSafetyPopup", target="dashboard")
+            self._call("unlockProtectiveStop", target="dashboard")
+        except RobotDisconnected:
+            raise
+        except RobotError as exc:
             raise ProtectiveStop(f"robot {self.host}: unlock refused: {exc}") from None
         self._wait_for(lambda s: not s.protective_stopped, timeout_s, "protective stop to clear")
         with self._lock:
             self._fault = None
         self._motion = None
-        self._rtde_c.reuploadScript()
+        self._call("reuploadScript", timeout_s=timeout_s + 5.0)
         self._wait_for_script(timeout_s)
 
     def recover_emergency_stop(self, timeout_s: float = 10.0) -> None:
@@ -538,20 +578,20 @@ class URRobot:
         # Returns at once when released; the timeout only bounds how long a state sample
         # taken after the release may take to arrive on a loaded host.
         self._wait_for(lambda s: not s.emergency_stopped, 2.0, "emergency stop to be released")
-        self._dash.powerOn()
-        self._dash.brakeRelease()
+        self._call("powerOn", target="dashboard")
+        self._call("brakeRelease", target="dashboard")
         self._wait_for(lambda s: s.robot_mode == 7, timeout_s, "robot to be RUNNING")
         with self._lock:
             self._fault = None
         self._motion = None
-        self._rtde_c.reuploadScript()
+        self._call("reuploadScript", timeout_s=timeout_s + 5.0)
         self._wait_for_script(timeout_s)
 
     def _wait_for_script(self, timeout_s):
         """Both views must see the script running: RTDEControlInterface refuses every command
         while its own (separate, possibly lagging) state still says STOPPED."""
-        c = self._rtde_c
-        self._wait_for(lambda s: s.runtime_state == 2 and c.isProgramRunning(), timeout_s, "control script to run")
+        self._wait_for(lambda s: s.runtime_state == 2 and self._call("isProgramRunning"), timeout_s,
+                       "control script to run")
 
     def _wait_for(self, pred, timeout_s, what):
         deadline = time.monotonic() + timeout_s
