@@ -104,10 +104,12 @@ def _as_pose(T, name: str) -> np.ndarray:
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise SafetyViolation([f"{name} pose is not a finite 4x4 transform"])
     R = T[:3, :3]
-    err = float(np.abs(R.T @ R - np.eye(3)).max())
-    if err > RIGID_TOL or np.linalg.det(R) <= 0 or np.abs(T[3] - (0.0, 0.0, 0.0, 1.0)).max() > 1e-12:
+    with np.errstate(all="ignore"):  # a junk matrix of 1e300s overflows: it is refused all the same
+        err = float(np.abs(R.T @ R - np.eye(3)).max())
+        det = float(np.linalg.det(R))
+    if not err <= RIGID_TOL or not det > 0 or np.abs(T[3] - (0.0, 0.0, 0.0, 1.0)).max() > 1e-12:
         raise SafetyViolation([f"{name} pose is not a rigid transform (rotation error {err:.2g}, "
-                               f"det {np.linalg.det(R):.3g}, bottom row {T[3].tolist()})"])
+                               f"det {det:.3g}, bottom row {T[3].tolist()})"])
     return T
 
 

@@ -195,6 +195,10 @@ class SessionController(QObject):
             root.removeHandler(self._log_handler)
             self._log_handler.close()
             self._log_handler = None
+        if path.is_symlink() or (path.exists() and not path.is_file()):
+            # A session writes only its own files: never through a link to somewhere else.
+            log.warning("the session log %s is not a regular file of the session: not written", path)
+            return
         try:
             h = logging.FileHandler(path, encoding="utf-8")
         except OSError:

@@ -99,3 +99,23 @@ def test_the_channel_runs_only_its_listed_commands(controller):
     assert not c.alive()
     with pytest.raises(RobotDisconnected):
         c.call("control", "isConnected")
+
+
+def test_a_pulled_cable_mid_motion_halts_the_arm_by_the_watchdog(robot, controller):
+    """The controller closes every connection: nothing can reach it, STOP answers at once,
+    and the controller's RTDE watchdog (kicked by the driver) stops the program and the arm."""
+    env = SafetyEnvelope(SafetyConfig())
+    st = robot.state()
+    target = st.T_B_C.copy()
+    target[1, 3] += 0.2
+    robot.execute(env.approve_linear(st.T_B_C, target, 0.05, 1.0, q_from=st.q))
+    _until(lambda: controller.status()["moving"], what="motion")
+    controller.drop_connections("close")
+    t0 = time.monotonic()
+    _until(lambda: isinstance(robot.fault(), RobotDisconnected), 5.0, "the loss to be seen")
+    with pytest.raises(RobotDisconnected):
+        robot.stop()
+    assert time.monotonic() - t0 < 4.0
+    _until(lambda: not controller.status()["moving"], 5.0, "the watchdog to stop the arm")
+    assert "watchdog" in controller.status()["fault_reason"]
+    controller.clear_faults()

@@ -184,3 +184,33 @@ def test_the_workcell_planes_lie_outside_the_apps_envelope():
     assert gate_ok.any()
     assert all(lim.plane_violation(x) is None for x in p[gate_ok])
     assert lim.plane_violation([0.0, 0.0, h["bed_top_z_m"] - 0.001]) is not None
+
+
+def test_the_rtde_watchdog_stops_the_program_when_the_client_goes_silent(cell):
+    cp, c, rows = cell
+    start = cp.status()["tcp_pose"]
+    target = list(start)
+    target[0] += 0.15
+    assert c.setWatchdog(5.0)
+    for _ in range(6):  # kicked: the program runs on
+        time.sleep(0.1)
+        assert c.kickWatchdog()
+    assert cp.status()["runtime_state"] == 2
+    assert c.moveL(target, 0.05, 0.5, asynchronous=True)
+    t0 = time.monotonic()
+    while cp.status()["runtime_state"] == 2:  # no more kicks: stopped after 0.2 s
+        assert time.monotonic() - t0 < 3.0
+        time.sleep(0.01)
+    assert 0.15 < time.monotonic() - t0 < 1.5
+    deadline = time.monotonic() + 2
+    while cp.status()["moving"]:
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    st = cp.status()
+    assert "watchdog" in st["fault_reason"] and st["tcp_pose"][0] < target[0] - 0.05
+    assert c.reuploadScript()
+    deadline = time.monotonic() + 5
+    while not c.isProgramRunning():
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    assert c.moveL(start, 0.25, 1.2)

@@ -12,8 +12,8 @@ cross the channel.
 The channel: one socketpair, one JSON object per line each way, one request at a time
 (a lock). Requests name a target ("control" | "dashboard"), a method from a fixed list
 (nothing else can be called: no eval, no pickle) and its arguments; replies carry "ok" and
-the value, or "error" with ur_rtde's message. The child exits when the socket closes, and
-(Linux) when its parent dies.
+the value, or "error" with ur_rtde's message. The child exits when the socket closes (the
+app closed it, or died).
 
     python -m echogui.devices.robot.control_process --fd N --host H --frequency F --slack S
 """
@@ -34,11 +34,11 @@ import time
 from echogui.devices.robot.errors import RobotConnectionError, RobotDisconnected, RobotError
 
 CONTROL_METHODS = frozenset({"moveL", "moveJ", "stopL", "stopJ", "isConnected", "isProgramRunning",
-                             "reuploadScript", "stopScript", "getForwardKinematics", "disconnect"})
+                             "reuploadScript", "stopScript", "getForwardKinematics", "disconnect",
+                             "setWatchdog", "kickWatchdog"})
 DASHBOARD_METHODS = frozenset({"closeSafetyPopup", "unlockProtectiveStop", "powerOn", "brakeRelease",
                                "disconnect"})
 _PR_SET_TIMERSLACK = 29
-_PR_SET_PDEATHSIG = 1
 MAX_LINE = 1 << 20
 
 
@@ -119,7 +119,8 @@ def main(argv=None) -> int:
     ap.add_argument("--frequency", type=float, default=125.0)
     ap.add_argument("--slack", type=float, default=0.0)
     args = ap.parse_args(argv)
-    _prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    # No PR_SET_PDEATHSIG: it fires when the *thread* that spawned us ends (the GUI connects
+    # from a worker thread). The parent's death closes the socket, and EOF ends us instead.
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C in a terminal is the app's to handle
     sock = socket.socket(fileno=args.fd)
     try:

@@ -32,6 +32,11 @@ our own RTDE stream in this process (same code path for the simulated controller
   at once (they come from the state stream). Measured during a 10 s moveL on the loaded
   2-core host: app 1.7 % + child 2.0 % of a core (in-process at 4 ms polls: 3.2 %); idle
   with the state stream: 2.25 % together (benchmarks/robot_stream.py).
+- Watchdog: after connecting (and after every recovery) the driver asks ur_rtde's script
+  for the controller's RTDE watchdog and kicks it at 10 Hz from a thread of this process:
+  when the kicks stop for 1 s (cable pulled, command child dead, this process hung) the
+  controller stops the program and the arm with it. STOP on a lost connection returns at
+  once with RobotDisconnected (the watchdog is what can still halt the arm then).
 - Command side CPU: RTDEControlInterface's receive thread polls (`available()`, then
   `sleep_for(100 µs)`; only after 21 empty polls does it block in a read). It only has to
   see the command hand-shake registers, runtime state and safety bits, so it subscribes at
@@ -79,6 +84,13 @@ START_TOLERANCE_M = 0.002
 START_TOLERANCE_RAD = 0.01
 STATE_STREAMS = ("rtde", "ur_rtde")
 _SAMPLE_PERIOD_S = 0.002  # 500 Hz
+# ur_rtde's RTDE watchdog (setWatchdog / kickWatchdog): the controller stops the program,
+# and with it the arm, when the app has not kicked it for 1/WATCHDOG_MIN_HZ s - a pulled
+# cable, a dead command child, a hung app. Kicks come from this process (through the child),
+# so all three count; 1 s rides out a loaded host's scheduling hiccups.
+WATCHDOG_MIN_HZ = 1.0
+WATCHDOG_KICK_S = 0.1
+STOP_TIMEOUT_S = 3.0
 _WAIT_POLL_S = 0.02  # a round trip to the command child costs ~0.3 ms of CPU there
 # Any of these set (or safety mode ≠ NORMAL) sends a block through the detailed fault checks.
 _STOP_BITS = (1 << SAFETY_BIT_PROTECTIVE_STOP | 1 << SAFETY_BIT_ESTOP | 1 << SAFETY_BIT_ROBOT_ESTOP
@@ -158,6 +170,8 @@ class URRobot:
         self._motion: ApprovedMotion | None = None
         self._motion_op_id = None
         self._motion_seen_running = False
+        self._kicker: threading.Thread | None = None
+        self._stop_kicks = threading.Event()
         self.samples_received = 0
 
     # ---------------------------------------------------------------- connection
@@ -201,6 +215,32 @@ class URRobot:
         if not got:
             self.disconnect()
             raise RobotConnectionError(f"robot {self.host}: no state received")
+        self._arm_watchdog()
+        self._stop_kicks.clear()
+        self._kicker = threading.Thread(target=self._kick, name=f"ur-watchdog-{self.host}", daemon=True)
+        self._kicker.start()
+
+    def _arm_watchdog(self) -> None:
+        """Ask the control script for the RTDE watchdog (it goes when the program stops)."""
+        try:
+            self._call("setWatchdog", WATCHDOG_MIN_HZ, timeout_s=5.0)
+        except RobotDisconnected:
+            raise
+        except RobotError:
+            pass  # not running yet (a protective stop): armed again by the recovery
+
+    def _kick(self) -> None:
+        while not self._stop_kicks.wait(WATCHDOG_KICK_S):
+            c = self._control
+            if c is None or not c.alive():
+                return
+            try:
+                if self.state().runtime_state == 2:
+                    c.call("control", "kickWatchdog", timeout_s=2.0)
+            except RobotDisconnected:
+                return
+            except RobotError:
+                pass  # between states; the next kick comes 0.1 s later
 
     def _connect_receive(self, left_s: float, timeout_s: float):
         """RTDEReceiveInterface for the fallback stream, built in a worker thread (its
@@ -253,6 +293,10 @@ class URRobot:
             stream.close()
 
     def disconnect(self) -> None:
+        self._stop_kicks.set()
+        if self._kicker is not None:
+            self._kicker.join(timeout=3.0)
+            self._kicker = None
         self._stop_poll.set()
         if self._poll_thread is not None:
             self._poll_thread.join(timeout=2.0)
@@ -537,11 +581,18 @@ class URRobot:
         if self._control is None:
             return
         m = self._motion
+        f = self.fault()
+        if isinstance(f, RobotDisconnected):
+            # Nothing reaches the robot through a lost connection: try the dashboard, and the
+            # controller's watchdog stops the program once the kicks stop arriving.
+            _dashboard_stop(self.host, timeout_s=0.5)
+            self._motion = None
+            raise f
         try:
             if m is not None and m.kind == "joint":
-                self._call("stopJ", a=deceleration or 2.0, asynchronous=False)
+                self._call("stopJ", a=deceleration or 2.0, asynchronous=False, timeout_s=STOP_TIMEOUT_S)
             else:
-                self._call("stopL", a=deceleration or 10.0, asynchronous=False)
+                self._call("stopL", a=deceleration or 10.0, asynchronous=False, timeout_s=STOP_TIMEOUT_S)
         except RobotDisconnected:
             # The command child is gone: stop the program, which halts the arm, another way.
             _dashboard_stop(self.host)
@@ -572,6 +623,7 @@ class URRobot:
         self._motion = None
         self._call("reuploadScript", timeout_s=timeout_s + 5.0)
         self._wait_for_script(timeout_s)
+        self._arm_watchdog()
 
     def recover_emergency_stop(self, timeout_s: float = 10.0) -> None:
         """After the e-stop button is released: power on, brake release, re-upload the script."""
@@ -586,6 +638,7 @@ class URRobot:
         self._motion = None
         self._call("reuploadScript", timeout_s=timeout_s + 5.0)
         self._wait_for_script(timeout_s)
+        self._arm_watchdog()
 
     def _wait_for_script(self, timeout_s):
         """Both views must see the script running: RTDEControlInterface refuses every command

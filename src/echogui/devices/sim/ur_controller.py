@@ -17,7 +17,8 @@ The parts (see ../../../../../shared/docs/ur-rtde.md):
   joint speed, safety planes: a violation is a protective stop);
 - `ur_script`: ur_rtde's control script (the register hand-shake and its commands);
 - `ur_rtde_server`: RTDE recipes and the 500 Hz stream; `ur_dashboard`: the dashboard;
-- here: the modes, the control loop, the sockets, and faults: protective stop (ramp down
+- here: the modes, the control loop (with the RTDE watchdog ur_rtde can set: a client
+  that goes silent stops the program), the sockets, and faults: protective stop (ramp down
   along the path, program ends), emergency stop (fast stop, power off), dropped connections
   (closed or silent), a controller restart, and clearing them. Any exception in a tick
   halts the arm and ends the program with the reason, never the control loop.
@@ -271,6 +272,17 @@ class SimulatedURController:
         self._restore_timer.daemon = True
         self._restore_timer.start()
 
+    def home(self, q=None):
+        """Put the arm at `q` (default: the start posture) at once: a reset between test runs
+        (a simulator's liberty; a real arm would have to move there)."""
+        with self._lock:
+            q = kin.default_start_q(self.arm.T_ft) if q is None else np.asarray(q, float)
+            if q.shape != (6,) or not np.all(np.isfinite(q)) or not kin.within_joint_limits(q):
+                raise ValueError("home needs six finite joint angles within the limits")
+            self.arm.halt()
+            self.arm.q = q.copy()
+            self.arm.set_tcp(self.arm.T_ft)
+
     def _restore_after_restart(self):
         if self.running and not self._listening:
             self._open_listeners()
@@ -369,6 +381,9 @@ class SimulatedURController:
                 self.rtde.stream(self._tick, payload_vals)
 
     def _control_tick(self, t, dt):
+        quiet = self.script.watchdog_expired(time.monotonic())
+        if quiet is not None:  # the client went silent: "stop" is the action ur_rtde asks for
+            self.script_error(f"RTDE watchdog: no input from the client for {quiet:.2f} s")
         event, reason = self.arm.step(t, dt)
         if event == "violation":
             self.protective_stop(reason)
@@ -379,9 +394,14 @@ class SimulatedURController:
     def _record(self, t):
         self.history.append(t, self.arm.pose)
 
+    def now(self) -> float:
+        return time.monotonic()
+
     def apply_inputs(self, names, vals):
         with self._lock:
+            now = time.monotonic()
             for name, v in zip(names, vals):
+                self.script.input_updated(name, now)
                 if name.startswith("input_int_register_"):
                     self.script.in_int[int(name[19:])] = v
                 elif name.startswith("input_double_register_"):
@@ -530,6 +550,8 @@ def main(argv=None) -> int:
                     ctrl.drop_connections(cmd.split()[1] if " " in cmd else "close")
                 elif cmd.startswith("clear"):
                     ctrl.clear_faults(full=cmd.endswith("full"))
+                elif cmd == "home":
+                    ctrl.home()
                 elif cmd.startswith("restart"):
                     ctrl.restart(float(cmd.split()[1]) if " " in cmd else 2.0)
                 elif cmd == "status":

@@ -5,7 +5,11 @@ ready, 2 done; the client writes a command id to input_int_register_0 with its p
 in input_double_register_0..; asynchronous moves report progress in output_int_register_2.
 Commands: MOVEJ 1, MOVEJ_IK 2, MOVEL 3, MOVEL_FK 4, SPEED_STOP 15, SERVO_STOP 16, SET_TCP 29,
 IK 30/46, PROTECTIVE_STOP 31, STOPL 33, STOPJ 34, 36/37, GET_TCP_OFFSET 40, FK 43/44,
-IS_STEADY 47, IK-has-solution 60/61, STOP_SCRIPT 255.
+IS_STEADY 47, IK-has-solution 60/61, SET_WATCHDOG 35, WATCHDOG 99 (a kick), STOP_SCRIPT 255.
+
+The watchdog is the controller's `rtde_set_watchdog("input_int_register_0", f, "stop")`,
+which ur_rtde's script calls on SET_WATCHDOG: when no client has written that register for
+1/f s, the program stops (and with it the arm). All watchdogs go with the program.
 
 A command with a non-finite or meaningless parameter (a NaN pose, a negative speed) is a
 script runtime error, as URScript raises one: the program halts, the arm stops, the
@@ -21,7 +25,8 @@ from echogui.devices.robot import kinematics as kin
 from echogui.devices.robot.trajectory import JointPath, LinearPath
 
 RUNTIME_STOPPED, RUNTIME_PLAYING = 1, 2
-_REALTIME_CMDS = {24, 11, 9, 10, 6, 25, 26, 27, 38, 58, 66, 67, 68, 69, 70, 71}
+_REALTIME_CMDS = {24, 11, 9, 10, 6, 25, 26, 27, 38, 58, 66, 67, 68, 69, 70, 71, 99}
+WATCHED_REGISTER = "input_int_register_0"
 
 
 class ScriptError(Exception):
@@ -59,6 +64,8 @@ class ScriptInterpreter:
         self._wr_count = 0
         self._op_id = 0
         self.commands_log: list[tuple[float, int]] = []  # (controller time, cmd) for tests
+        self.watchdog_period_s: float | None = None
+        self.last_input_s = 0.0  # host monotonic time of the watched register's last update
 
     # -- program state
     def start_program(self):
@@ -78,6 +85,18 @@ class ScriptInterpreter:
         self.runtime_state = RUNTIME_STOPPED
         self.blocked = None
         self._executing = False
+        self.watchdog_period_s = None
+
+    def input_updated(self, name: str, now_s: float) -> None:
+        if name == WATCHED_REGISTER:
+            self.last_input_s = now_s
+
+    def watchdog_expired(self, now_s: float) -> float | None:
+        """Seconds since the watched register's last update, if the watchdog has run out."""
+        if self.watchdog_period_s is None or not self.playing:
+            return None
+        quiet = now_s - self.last_input_s
+        return quiet if quiet > self.watchdog_period_s else None
 
     @property
     def playing(self) -> bool:
@@ -151,6 +170,8 @@ class ScriptInterpreter:
             self.ctrl.script_error(f"script runtime error in command {cmd}: {exc}")
 
     def _process(self, cmd: int, t: float):
+        if cmd == 99:  # a watchdog kick: the register's update is the whole point
+            return
         self.commands_log.append((t, cmd))
         c = self.ctrl
         arm = c.arm
@@ -202,6 +223,9 @@ class ScriptInterpreter:
         elif cmd == 31:
             c.protective_stop("protective stop requested by the client")
             return
+        elif cmd == 35:
+            self.watchdog_period_s = 1.0 / _positive(d[0], "the watchdog frequency")
+            self.last_input_s = c.now()
         elif cmd in (36, 37):
             self.out_int[1] = 1
         elif cmd == 40:

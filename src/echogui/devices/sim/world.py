@@ -14,8 +14,8 @@ On start the process prints one JSON line on stdout, e.g.
      "board_T_B": [[...]], "layout": {...}, "phantom": "male_stocky", "seed": 0, "pid": 123}
 and runs until SIGINT/SIGTERM (or, with --exit-on-stdin-eof, until its parent closes
 stdin). Lines on stdin inject faults and answer one line each ("ok", "error ...", or JSON):
-`pstop`, `estop`, `drop [close|silent]`, `clear [full]`, `restart [DOWN_S]`, `status` go to the
-controller;
+`pstop`, `estop`, `drop [close|silent]`, `clear [full]`, `restart [DOWN_S]`, `home`, `status` go
+to the controller;
 `lidar METHOD [ARG...]` calls the emulator's fault-injection method of that name.
 A start-up failure (port in use, bad phantom, link path taken) prints one line on stderr
 and exits with status 2.
@@ -168,6 +168,8 @@ class World:
                 c.drop_connections(args[0] if args else "close")
             elif cmd == "clear":
                 c.clear_faults(full=bool(args and args[0] == "full"))
+            elif cmd == "home":
+                c.home()
             elif cmd == "restart":
                 c.restart(float(args[0]) if args else 2.0)
             elif cmd == "status":
