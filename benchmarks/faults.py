@@ -59,6 +59,7 @@ def _report(name: str, res: dict) -> list[str]:
 
 
 def _spawn(name: str, n, seed: int, host: str, out: Path) -> subprocess.Popen:
+    n = n if name == "c1" else int(n)
     return subprocess.Popen([sys.executable, str(Path(__file__)), "--part", name, "--n", str(n), "--seed", str(seed),
                              "--host", host, "--json", str(out)], stderr=subprocess.PIPE, text=True)
 

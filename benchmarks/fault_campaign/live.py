@@ -43,6 +43,12 @@ RESPONSIVE_S, STOP_S, HALT_S, JOIN_S = 0.5, 3.0, 3.0, 30.0
 WORDS = {"lidar unplug": ("lidar",), "protective stop": ("protective stop",),
          "robot disconnect": ("lost", "disconnect", "ended", "connection"),
          "controller restart": ("lost", "disconnect", "ended", "connection")}
+# A fault the phase does not touch (the move to the pose uses no LiDAR): the operator's STOP
+# ends it, and says so; the device monitor's banner is what reports the LiDAR.
+UNTOUCHED = {("lidar unplug", "move to pose"): ("stopped by the operator",)}
+# How long each phase runs without a fault on the simulated world (measured on the 2-core
+# host: 14.0 / 11.2 / 4.5 s); `run(..., durations=None)` measures them again.
+DURATIONS_S = {"calibration": 14.0, "sweeps": 11.0, "move to pose": 4.5}
 LAYOUT = planning.DEFAULT_LAYOUT
 PARAMS = acq.AcquisitionParams(move_speed_m_s=0.25, move_acc_m_s2=1.2, joint_speed_rad_s=1.05,
                                joint_acc_rad_s2=1.4, settle_s=0.05, revolutions_per_pose=1, lidar_timeout_s=2.0)
@@ -201,7 +207,7 @@ def trial(cell: Cell, fault: str, phase: str, delay_s: float, workdir: Path) -> 
     else:
         text = str(msg) if msg is not None else ""
         res["message_ok"] = (msg is not None and "\n" not in text and 0 < len(text) < 600
-                             and any(w in text.lower() for w in WORDS[fault]))
+                             and any(w in text.lower() for w in UNTOUCHED.get((fault, phase), WORDS[fault])))
     res["message"] = (str(msg) if msg is not None else repr(outcome.get("other", "")))[:240]
     return res
 
@@ -241,7 +247,7 @@ def _kept(session: Session, phase: str, events, shown, t_fault: float) -> bool:
     return True
 
 
-def run(n_per_fault: int, seed: int, host: str, log=print, durations: dict | None = None) -> dict:
+def run(n_per_fault: int, seed: int, host: str, log=print, durations: dict | None = DURATIONS_S) -> dict:
     """`durations`: how long each phase runs without a fault (s); measured first if None.
     The fault's moment is uniform over the middle 80 % of it."""
     rng = np.random.default_rng(seed)
