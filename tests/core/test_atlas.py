@@ -8,7 +8,9 @@ import pytest
 
 from echogui.core import atlas as A
 from echogui.core.phantoms import list_phantoms, load_phantom, load_template
-from echogui.core.registration import RegistrationParams, register
+from echogui.core.registration import RegistrationParams, multiatlas, register
+from echogui.core.registration.atlas_fit import weighted_geometric_median
+from echogui.core.registration.toolbox import apply, scaled_icp
 
 
 def test_atlas_cloud_is_a_chest_front_with_its_pmi_on_a_ray():
@@ -42,7 +44,7 @@ def test_memoised_and_exclusion():
 
 def test_weighted_geometric_median_ignores_an_outlier():
     P = np.array([[0.0, 0, 0], [0.001, 0, 0], [-0.001, 0, 0], [0, 0.001, 0], [0.2, 0.2, 0]])
-    m = A.weighted_geometric_median(P, np.ones(5))
+    m = weighted_geometric_median(P, np.ones(5))
     assert np.linalg.norm(m) < 0.002
 
 
@@ -50,18 +52,16 @@ def test_scaled_icp_start_equals_the_given_similarity():
     """With zero iterations' worth of motion (target = the moved source), the start is T."""
     import open3d as o3d
 
-    from echogui.core.registration import _apply
-
     rng = np.random.default_rng(0)
     pts = rng.uniform([-0.1, 0.4, 0.2], [0.1, 0.6, 0.25], (400, 3))
     T = np.eye(4)
     T[:3, :3] *= 0.9
     T[:3, 3] = [-0.5, -0.3, -0.2]
-    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(_apply(T, pts)))
+    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(apply(T, pts)))
     tgt.estimate_normals()
     src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    out = A.scaled_icp(src, tgt, T, 1.0, 0.01, RegistrationParams())
-    assert np.abs(_apply(out, pts) - _apply(T, pts)).max() < 1e-3
+    out = scaled_icp(src, tgt, T, 1.0, 0.01, 30, 0.005)
+    assert np.abs(apply(out, pts) - apply(T, pts)).max() < 1e-3
 
 
 @pytest.fixture(scope="module")
@@ -90,7 +90,7 @@ def test_atlas_method_leave_one_out(male_thin_scan):
     r = register(pts, np.zeros_like(pts), "auto", p, templates=tpl)
     assert r.method == "atlas" and r.converged, r.reason
     assert "male_thin" not in r.info["atlas_used"] and "male_thin" not in r.info["atlas_costs_m"]
-    assert len(r.info["atlas_used"]) == p.atlas_k
+    assert len(r.info["atlas_used"]) == p.atlas.k
     assert np.linalg.norm(r.template_point_B - gt) < 0.02
     # deterministic
     r2 = register(pts, np.zeros_like(pts), "auto", p, templates=tpl)
@@ -110,23 +110,20 @@ def test_template_atlas_keeps_the_annotation_and_is_memoised():
 
 def test_map_keeps_the_order_of_its_items_on_threads():
     items = list(range(20))
-    out = A._map(lambda i: (time.sleep(0.001 * (20 - i)), i * i)[1], items, 2)
+    out = multiatlas.map_ordered(lambda i: (time.sleep(0.001 * (20 - i)), i * i)[1], items, 2)
     assert out == [i * i for i in items]
 
 
 def test_prefetch_and_prepare_give_the_same_prepared_atlases():
     p = RegistrationParams()
-    from echogui.core.registration import multistart_params
-
-    mp = multistart_params(p)
-    th = A.prefetch(p, mp)
-    assert A.prefetch(p, mp) is th  # once per process
+    th = multiatlas.prefetch(p)
+    assert multiatlas.prefetch(p) is th  # once per process
     th.join(timeout=60)
-    atl = A.prepare(p, mp)
+    atl = multiatlas.prepare(p)
     assert sorted(atl) == list_phantoms()
-    src, coarse, start, fp = A._prepare_ms(atl["male_thin"], p, mp)
+    src, coarse, start, fp = multiatlas._prepare_ms(atl["male_thin"], p)
     assert len(start.points) < len(coarse.points) < len(src.points) <= len(atl["male_thin"].points)
-    assert A._prepare_ms(atl["male_thin"], p, mp)[0] is src
+    assert multiatlas._prepare_ms(atl["male_thin"], p)[0] is src
 
 
 def test_ours_leave_one_out_on_a_clean_scan(male_thin_scan):

@@ -9,7 +9,9 @@ import pytest
 
 import synthetic_body as sb
 from echogui.core.preprocessing import preprocess
-from echogui.core.registration import (RegistrationParams, _fitness, _gauss, cpd_nonrigid, register)
+from echogui.core.registration import FitParams, MultiStartParams, RegistrationParams, cpd_nonrigid, register
+from echogui.core.registration.cpd import gauss
+from echogui.core.registration.toolbox import fitness
 from scipy.spatial import cKDTree
 
 TEMPLATES = {"male": sb.make_template(sb.MALE, "male"), "female": sb.make_template(sb.FEMALE, "female")}
@@ -55,16 +57,16 @@ def test_fitness_is_template_to_scan(subject):
     # Recompute by hand from the aligned template: fraction of template points with a scan
     # point within the ICP distance (the scan is voxel-downsampled inside register()).
     d = scan.query(r.aligned_points)[0]
-    f_manual = np.mean(d <= PAPER.icp_distance_m)
+    f_manual = np.mean(d <= PAPER.fit.icp_distance_m)
     assert abs(f_manual - r.fitness) < 0.03
     # The other direction is capped by the scan's extra coverage and could never reach 0.9.
     d_back = cKDTree(r.aligned_points).query(pre.points)[0]
-    assert np.mean(d_back <= PAPER.icp_distance_m) < 0.8
+    assert np.mean(d_back <= PAPER.fit.icp_distance_m) < 0.8
 
 
 def test_fitness_helper():
     tree = cKDTree(np.zeros((1, 3)))
-    f, rmse = _fitness(np.array([[0.0, 0, 0.005], [0, 0, 0.02]]), tree, 0.01)
+    f, rmse = fitness(np.array([[0.0, 0, 0.005], [0, 0, 0.02]]), tree, 0.01)
     assert f == 0.5 and np.isclose(rmse, 0.005)
 
 
@@ -97,7 +99,8 @@ def test_paper_gives_up_with_a_reason(subject):
     dome = np.c_[X.ravel(), Y.ravel(), np.sqrt(np.maximum(0.06 ** 2 - X.ravel() ** 2 - Y.ravel() ** 2, 0))]
     dome = dome[dome[:, 2] > 0.02]
     r = register(pre.points, pre.normals, sb.StandInTemplate(dome, dome[0], np.array([0, 0, 1.0])),
-                 replace(PAPER, scale_max=1.3, max_scale_steps=2, fitness_threshold=0.99))
+                 replace(PAPER, fit=replace(PAPER.fit, scale_max=1.3, fitness_threshold=0.99),
+                         paper=replace(PAPER.paper, max_scale_steps=2)))
     assert not r.converged
     assert "scale" in r.reason and "best fitness" in r.reason
 
@@ -148,7 +151,7 @@ def test_cpd_recovers_a_smooth_deformation():
                            0.015 * np.exp(-((p[:, 0] ** 2 + p[:, 1] ** 2) / 0.05 ** 2))]
     Xs = Yp + bump(Yp)
     W, sigma2, C = cpd_nonrigid(Xs, Yp, beta=0.05, lam=1.0, w=0.0, iterations=100, centres=Yp[::3])
-    moved = Yp + _gauss(Yp, C, 0.05) @ W
+    moved = Yp + gauss(Yp, C, 0.05) @ W
     err_before = np.sqrt(np.mean(np.sum((Xs - Yp) ** 2, axis=1)))
     err_after = np.sqrt(np.mean(np.sum((Xs - moved) ** 2, axis=1)))
     assert err_after < 0.3 * err_before
@@ -197,7 +200,7 @@ def test_ours_on_a_held_out_phantom_leave_one_out():
     assert r.method == "ours" and r.converged, r.reason
     used = r.info["atlas_used"]
     assert "male_tall_slim" not in used and "male_tall_slim" not in r.info["atlas_costs_m"]
-    assert len(used) == RegistrationParams().atlas_k
+    assert len(used) == RegistrationParams().multistart.k
     assert r.template == "male"  # the best atlas's sex
     assert _tangential(pre, r.template_point_B, gt) < 0.012  # benchmark: 6.6-7.6 mm on this body
     mid = 0.5 * sum(np.percentile(pre.points[:, 0], [2, 98]))
@@ -242,14 +245,14 @@ def test_a_failed_shape_model_fit_leaves_the_atlas_point():
     for sp, why in ((ShapeModelParams(max_shift_m=0.0005), "kept the atlases'"),
                     (ShapeModelParams(min_pairs=10 ** 6), "pairs"),
                     (ShapeModelParams(min_members=20), "fewer than 20 bodies")):
-        _, r, _ = _held_out(name, 3, RegistrationParams(atlas_exclude=(name,), shape_model_params=sp))
+        _, r, _ = _held_out(name, 3, RegistrationParams(atlas_exclude=(name,), shape_model=sp))
         assert not r.info["shape_model"]["used"] and why in r.info["shape_model"]["reason"]
         assert np.array_equal(r.template_point_B, rm.template_point_B) and r.converged
 
 
 def test_ours_is_deterministic_whatever_the_thread_count():
     pre, r1, _ = _held_out("male_tall_slim", 3, RegistrationParams(method="ours", atlas_exclude=("male_tall_slim",),
-                                                                    ms_threads=1))
+                                                                    multistart=MultiStartParams(threads=1)))
     _, r2, _ = _held_out("male_tall_slim", 3)
     _, r3, _ = _held_out("male_tall_slim", 3)
     assert np.array_equal(r1.template_point_B, r2.template_point_B)
@@ -261,7 +264,7 @@ def test_ours_records_every_start_and_keeps_the_patient_frame():
     pre, r, _ = _held_out("male_tall_slim", 3)
     starts = [a for a in r.attempts if a.stage == "start"]
     n_atlases = len(r.info["atlas_starts"])
-    assert len(starts) == r.info["n_starts"] == n_atlases * len(RegistrationParams().ms_head_offsets_m)
+    assert len(starts) == r.info["n_starts"] == n_atlases * len(RegistrationParams().multistart.head_offsets_m)
     assert {a.template for a in r.attempts if a.stage == "atlas-fit"} <= set(r.info["atlas_costs_m"])
     R = r.T_B_template[:3, :3] / r.scale
     assert R[:, 1] @ np.array([0, 1.0, 0]) > np.cos(np.radians(30))
@@ -281,21 +284,21 @@ def test_ours_template_choice_restricts_the_atlas_by_sex():
 
 
 def test_ours_without_phantoms_uses_the_templates_then_falls_back(monkeypatch):
-    from echogui.core import atlas
+    from echogui.core.registration import multiatlas
 
-    monkeypatch.setattr(atlas, "prepare", lambda *a, **k: {})
+    monkeypatch.setattr(multiatlas, "prepare", lambda *a, **k: {})
     pre, r, gt = _held_out("male_tall_slim", 3)
     assert r.method == "ours" and set(r.info["atlas_starts"]) == {"template:male", "template:female"}
     assert r.converged and _tangential(pre, r.template_point_B, gt) < 0.015
     # no member at all: the patient-frame template fit, said so
-    p = RegistrationParams(method="ours", atlas_exclude=("male_tall_slim",), ms_templates_as_atlases=False)
+    p = RegistrationParams(method="ours", atlas_exclude=("male_tall_slim",), multistart=MultiStartParams(templates_as_atlases=False))
     pre, r, gt = _held_out("male_tall_slim", 3, p)
     assert r.method == "template" and "no atlas" in r.info["fallback"]
     assert r.converged and _tangential(pre, r.template_point_B, gt) < 0.010
 
 
 def test_ours_with_every_start_rejected_does_not_converge_and_says_why():
-    p = RegistrationParams(method="ours", atlas_exclude=("male_tall_slim",), max_axis_angle_deg=0.0)
+    p = RegistrationParams(method="ours", atlas_exclude=("male_tall_slim",), fit=FitParams(max_axis_angle_deg=0.0))
     pre, r, _ = _held_out("male_tall_slim", 3, p)
     assert not r.converged and "flipped" in r.reason
     assert np.all(np.isfinite(r.template_point_B))  # still a point to show, never to move to
@@ -303,7 +306,7 @@ def test_ours_with_every_start_rejected_does_not_converge_and_says_why():
 
 
 def test_patient_frame_starts_follow_the_patient_frame():
-    from echogui.core.registration import _patient_rotation, patient_frame_starts
+    from echogui.core.registration.toolbox import patient_frame_starts, patient_rotation
 
     rng = np.random.default_rng(1)
     atlas_pts = rng.uniform([-0.15, 0.0, 0.0], [0.15, 0.3, 0.05], (500, 3))
@@ -312,7 +315,7 @@ def test_patient_frame_starts_follow_the_patient_frame():
     poses = patient_frame_starts(atlas_pts, scan, head, anterior, (-0.05, 0.0, 0.05), "frame")
     assert [k for k, _ in poses] == ["frame-5cm", "frame+0cm", "frame+5cm"]
     for _, T in poses:
-        assert np.allclose(T[:3, :3], _patient_rotation(head, anterior))
+        assert np.allclose(T[:3, :3], patient_rotation(head, anterior))
     # successive starts are 5 cm apart along the head axis
     assert np.allclose(poses[2][1][:3, 3] - poses[1][1][:3, 3], 0.05 * head)
     # the centred start: top levels agree, and it sits mid-body across and along

@@ -7,6 +7,7 @@ HELP = "estimate the initial probe pose from a raw two-sweep cloud (writes POSE.
 
 def add_arguments(p):
     from echogui.cli._common import axis_argument
+    from echogui.core import methods
 
     p.add_argument("raw", metavar="RAW.ply")
     p.add_argument("-o", "--output", required=True, metavar="POSE.json")
@@ -14,13 +15,7 @@ def add_arguments(p):
                    help="chest template; auto tries both and keeps the better fit")
     axis_argument(p, "--head-axis", "+y", "patient's head direction in {B}")
     axis_argument(p, "--anterior-axis", "+z", "out of the patient's chest in {B}")
-    p.add_argument("--method", choices=("ours", "multiatlas", "template", "atlas", "paper"), default="ours",
-                   help="ours: multiatlas, then a statistical shape model of the shipped bodies fitted to "
-                        "the scan carries the PMI; multiatlas: every shipped body and both templates as "
-                        "annotated atlases, several starts each in the patient frame, the best fits' points "
-                        "fused; template: one chest "
-                        "template, patient-frame init, flip rejection, robust scaled and affine fit; "
-                        "atlas: template, then the atlases started from its fit; paper: II-C as published")
+    p.add_argument("--method", choices=tuple(methods.SUMMARIES), default=methods.DEFAULT, help=methods.help_text())
     p.add_argument("--standoff-m", type=float, default=0.05, help="pre-contact distance along the normal")
     p.add_argument("--templates-dir", metavar="DIR", help="read male/female templates from DIR")
     p.add_argument("--quiet", action="store_true")

@@ -7,6 +7,7 @@ HELP = "inspect, export or reprocess a saved session folder offline"
 
 def add_arguments(p):
     from echogui.cli._common import axis_argument
+    from echogui.core import methods
 
     sub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
     o = sub.add_parser("open", help="validate a session and print its summary")
@@ -19,7 +20,7 @@ def add_arguments(p):
     r.add_argument("--calibration", metavar="CALIBRATION.json",
                    help="use this calibration instead of the session's (it is copied in)")
     r.add_argument("--template", choices=["male", "female", "auto"], default="auto")
-    r.add_argument("--method", choices=["ours", "multiatlas", "template", "atlas", "paper"], default="ours")
+    r.add_argument("--method", choices=tuple(methods.SUMMARIES), default=methods.DEFAULT, help=methods.help_text())
     axis_argument(r, "--head-axis", "+y", "patient head direction in {B}")
     axis_argument(r, "--anterior-axis", "+z", "out-of-chest direction in {B}")
 

@@ -20,10 +20,9 @@ from echogui.core.errors import InputError
 from echogui.core.geometry import parse_axis
 from echogui.core.preprocessing import PreprocessParams, PreprocessResult, preprocess
 from echogui.core.probe_pose import ProbePose, ProbePoseParams, probe_pose
-from echogui.core.registration import RegistrationParams, RegistrationResult, register
+from echogui.core.registration import METHODS, RegistrationParams, RegistrationResult, register
 
 TEMPLATE_CHOICES = ("male", "female", "auto")
-METHODS = ("paper", "ours", "multiatlas", "template", "atlas")
 
 
 @dataclass(frozen=True)
@@ -96,10 +95,9 @@ def estimate(points: np.ndarray, params: EstimateParams = EstimateParams(),
         reg_params = replace(reg_params, method=params.method)
     if reg_params.method in ("ours", "multiatlas"):
         # The atlases do not depend on the scan: build them on the second core meanwhile.
-        from echogui.core.atlas import prefetch
-        from echogui.core.registration import multistart_params
+        from echogui.core.registration.multiatlas import prefetch
 
-        prefetch(reg_params, multistart_params(reg_params, params.template))
+        prefetch(reg_params)
 
     report("preprocess", 0.05)
     t0 = time.perf_counter()
