@@ -7,7 +7,8 @@ Each trial runs the phase on a worker thread as the app does, injects the fault 
 random delay, presses STOP 0.3 s later (the operator's reflex), and checks:
 - responsive: this (the "GUI") thread was never held up more than RESPONSIVE_S;
 - STOP works: the stop returned within STOP_S (a RobotError from a lost robot is an answer);
-- the motion halts: the simulated arm stands still within HALT_S of the fault;
+- the motion halts: the simulated arm stands still within HALT_S of the fault (and stays so
+  for STILL_S);
 - nothing lost: every LiDAR block the sweep showed the operator is in the session's sweeps,
   every calibration pose finished before the fault is in its calibration capture;
 - one clear message: the phase ended in one AcquisitionError of one line naming the fault.
@@ -39,7 +40,7 @@ from echogui.devices.safety import SafetyConfig, SafetyEnvelope
 
 FAULTS = ("lidar unplug", "protective stop", "robot disconnect", "controller restart")
 PHASES = ("calibration", "sweeps", "move to pose")
-RESPONSIVE_S, STOP_S, HALT_S, JOIN_S = 0.5, 3.0, 3.0, 30.0
+RESPONSIVE_S, STOP_S, HALT_S, JOIN_S, STILL_S = 0.5, 3.0, 3.0, 30.0, 0.5
 WORDS = {"lidar unplug": ("lidar",), "protective stop": ("protective stop",),
          "robot disconnect": ("lost", "disconnect", "ended", "connection"),
          "controller restart": ("lost", "disconnect", "ended", "connection")}
@@ -170,8 +171,9 @@ def trial(cell: Cell, fault: str, phase: str, delay_s: float, workdir: Path) -> 
         time.sleep(0.005)
         lag = max(lag, time.monotonic() - t - 0.005)
         if not injected and time.monotonic() >= t_fault:
-            t_fault = time.monotonic()
             _inject(cell, fault)
+            t_fault = time.monotonic()  # in effect now (an unplug takes the emulator a moment)
+            watch = HaltWatch(cell, t_fault)
             injected = True
         if injected and not stopped and time.monotonic() >= t_fault + 0.3:
             t0 = time.monotonic()
@@ -184,8 +186,9 @@ def trial(cell: Cell, fault: str, phase: str, delay_s: float, workdir: Path) -> 
             stopped = True
     late = not injected
     if late:  # the phase ended first: the fault still hits the idle cell
-        t_fault = time.monotonic()
         _inject(cell, fault)
+        t_fault = time.monotonic()
+        watch = HaltWatch(cell, t_fault)
     worker.join(JOIN_S)
     if not stopped:  # the phase gave up before the operator's reflex: STOP must still answer
         t0 = time.monotonic()
@@ -196,7 +199,7 @@ def trial(cell: Cell, fault: str, phase: str, delay_s: float, workdir: Path) -> 
             pass
         stop_s = time.monotonic() - t0
     hang = worker.is_alive()
-    halted = _halts(cell, t_fault)
+    halted = watch.halted()
     res = {"fault": fault, "phase": phase, "delay_s": round(delay_s, 2), "late": late, "hang": hang,
            "responsive": lag <= RESPONSIVE_S, "lag_s": round(lag, 3),
            "stop_ok": stop_s is not None and stop_s <= STOP_S, "halted": halted}
@@ -212,17 +215,35 @@ def trial(cell: Cell, fault: str, phase: str, delay_s: float, workdir: Path) -> 
     return res
 
 
-def _halts(cell: Cell, t_fault: float) -> bool:
-    deadline = t_fault + HALT_S
-    while time.monotonic() < deadline + 1.0:
-        try:
-            st = cell.status()
-        except Exception:  # noqa: BLE001 - the world answers its own stdin even while restarting
-            st = None
-        if st is not None and not st["moving"] and max(abs(v) for v in st["tcp_speed"]) < 1e-9:
-            return time.monotonic() <= deadline + 0.5
-        time.sleep(0.02)
-    return False
+class HaltWatch:
+    """Polls the simulated arm from the fault on (20 Hz, on its own thread, so a slow phase
+    cannot hide when the arm stopped): halted when it stood still within HALT_S."""
+
+    def __init__(self, cell: Cell, t_fault: float):
+        self.cell, self.t_fault = cell, t_fault
+        self.t_still: float | None = None
+        self._thread = threading.Thread(target=self._poll, name="halt-watch", daemon=True)
+        self._thread.start()
+
+    def _poll(self) -> None:
+        while time.monotonic() < self.t_fault + HALT_S + 1.0:
+            try:
+                st = self.cell.status()
+            except Exception:  # noqa: BLE001 - the world answers its own stdin even while restarting
+                st = None
+            now = time.monotonic()
+            if st is not None and not st["moving"] and max(abs(v) for v in st["tcp_speed"]) < 1e-9:
+                if self.t_still is None:
+                    self.t_still = now
+                elif now - self.t_still >= STILL_S:
+                    return  # it stays halted
+            else:
+                self.t_still = None  # it moved again
+            time.sleep(0.05)
+
+    def halted(self) -> bool:
+        self._thread.join()
+        return self.t_still is not None and self.t_still - self.t_fault <= HALT_S
 
 
 def _kept(session: Session, phase: str, events, shown, t_fault: float) -> bool:

@@ -96,8 +96,15 @@ def tree_state(root: Path, skip=()) -> dict:
 
 
 # ---------------------------------------------------------------------- mutations
+def _regular(path: Path) -> Path:
+    """The campaign's own reads must not block on a FIFO an earlier operation put there."""
+    if path.is_symlink() or not path.is_file():
+        raise ValueError(f"{path.name} is no longer a regular file")
+    return path
+
+
 def _rewrite_json(path: Path, fn) -> None:
-    d = json.loads(path.read_text())
+    d = json.loads(_regular(path).read_text())
     fn(d)
     path.write_text(json.dumps(d))
 
@@ -105,7 +112,7 @@ def _rewrite_json(path: Path, fn) -> None:
 def _update_hash(work: Path, name: str) -> None:
     kind = next(k for k, v in _kinds().items() if v == name)
     _rewrite_json(work / "session.json",
-                  lambda m: m["files"].get(kind, {}).__setitem__("sha256", _sha((work / name).read_bytes()))
+                  lambda m: m["files"].get(kind, {}).__setitem__("sha256", _sha(_regular(work / name).read_bytes()))
                   if isinstance(m["files"].get(kind), dict) else None)
 
 
@@ -121,14 +128,14 @@ def _weird_value(rng):
 
 def _npz_edit(path: Path, fn) -> None:
     from echogui.core.io import save_npz_atomic
-    with np.load(path, allow_pickle=False) as z:
+    with np.load(_regular(path), allow_pickle=False) as z:
         d = {k: z[k].copy() for k in z.files}
     fn(d)
     save_npz_atomic(path, **d)
 
 
 def _ply_header_lie(path: Path, rng) -> None:
-    data = path.read_bytes()
+    data = _regular(path).read_bytes()
     i = data.index(b"element vertex ") + len(b"element vertex ")
     j = data.index(b"\n", i)
     claim = [b"-5", b"1000000000000", str(int(data[i:j]) * 2).encode(), b"0"][int(rng.integers(0, 4))]
@@ -137,7 +144,7 @@ def _ply_header_lie(path: Path, rng) -> None:
 
 def _ply_far(path: Path, rng) -> None:
     from plyfile import PlyData
-    ply = PlyData.read(str(path))
+    ply = PlyData.read(str(_regular(path)))
     v = ply["vertex"].data
     v["x"][: max(1, len(v) // 100)] += 1e9
     ply.write(str(path))
@@ -296,8 +303,8 @@ def mutate(work: Path, rng) -> tuple[list[str], bool]:
         fn = OPS[int(rng.choice(len(OPS), p=weights / weights.sum()))][0]
         try:
             refuse |= bool(fn(work, rng))
-        except (OSError, ValueError, KeyError, TypeError, IndexError, json.JSONDecodeError, StopIteration):
-            pass  # the operation met an earlier one's damage: the folder is what it is
+        except Exception:  # noqa: BLE001 - the operation met an earlier one's damage: the folder is what it is
+            pass
         names.append(fn.__name__[4:])
     return names, refuse
 

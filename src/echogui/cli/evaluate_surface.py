@@ -32,7 +32,7 @@ def run(args) -> int:
     from echogui.cli._common import output_path
     from echogui.core.errors import InputError
     from echogui.core.evaluation_surface import error_figure, surface_metrics_detailed
-    from echogui.core.io import read_cloud_ply, to_jsonable, write_json_atomic
+    from echogui.core.io import atomic_path, read_cloud_ply, to_jsonable, write_json_atomic
     from echogui.core.preprocessing import PreprocessParams, check_cloud
 
     out = output_path(args.output, args.cloud, args.ground_truth) if args.output else None
@@ -47,7 +47,9 @@ def run(args) -> int:
     fig = args.figure or (str(Path(out).with_suffix(".png")) if out else None)
     if fig:
         fig = str(output_path(fig, args.cloud, args.ground_truth, out))
-        error_figure(fig, detail["aligned"], detail["d_aligned"], gt, title=f"{Path(args.cloud).name} vs ground truth")
+        with atomic_path(fig) as tmp:
+            error_figure(tmp, detail["aligned"], detail["d_aligned"], gt,
+                         title=f"{Path(args.cloud).name} vs ground truth")
         metrics["figure"] = fig
     if out:
         write_json_atomic(out, metrics)

@@ -250,6 +250,14 @@ class ControlClient:
             raise RobotError(f"robot {self.host}: {method}: {reply.get('error', '?')}")
         return reply.get("value")
 
+    def abandon(self) -> None:
+        """Kill the child now (its connection is known dead); calls in flight and later ones
+        raise RobotDisconnected. Quiet: on_exit is not called for it."""
+        self._closing = True
+        if self._dead is None:
+            self._dead = "the robot connection was lost"
+        self._kill()
+
     def _kill(self) -> None:
         if self._proc is not None and self._proc.poll() is None:
             self._proc.kill()

@@ -330,8 +330,18 @@ class URRobot:
 
     def _mark_disconnected(self, why: str):
         with self._lock:
-            if not isinstance(self._fault, RobotDisconnected):
+            first = not isinstance(self._fault, RobotDisconnected)
+            if first:
                 self._fault = RobotDisconnected(f"robot {self.host}: state stream lost ({why})")
+            if self._sample_waiters:
+                self._sample_event.notify_all()
+        control = self._control
+        if first and control is not None:
+            # We cannot see the robot: its command child goes too. A call blocked in ur_rtde
+            # on the dead connection returns at once, the kicks stop, and the controller's
+            # watchdog stops the program (a robot we cannot see must not move). A reconnect
+            # starts a new child.
+            control.abandon()
 
     # ---------------------------------------------------------------- state stream
     def _ingest(self, ts: np.ndarray, poses: np.ndarray, safety_mode: np.ndarray, sbits: np.ndarray, raw,
