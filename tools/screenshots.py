@@ -3,17 +3,16 @@
     python tools/screenshots.py [--out docs/screenshots] [--offline]
 
 Re-runs itself under xvfb-run when there is no X display (the 3D view needs one).
-Live mode (default when the drivers and the simulated world exist): the real bedside flow
-on the simulated world — Connect, 20-pose calibration, the two sweeps with live points,
-estimate, review and the move to the pre-contact pose. Offline mode (or when something is
-missing): a session made from the offline simulator's captures, opened with File → Open.
+Live mode (default): the real bedside flow on the simulated world — Connect, 20-pose
+calibration, the two sweeps with live points, estimate, review and the move to the
+pre-contact pose. Offline mode: a session made from the offline simulator's captures, opened
+with File → Open.
 Settings go to a temporary folder, never the user's.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import os
 import shutil
 import subprocess
@@ -25,19 +24,6 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-LIVE_MODULES = ("echogui.devices.profile", "echogui.devices.lidar.c1", "echogui.devices.robot.ur",
-                "echogui.devices.safety", "echogui.devices.acquisition", "echogui.core.calibration",
-                "echogui.core.planning")
-
-
-def available(module: str) -> bool:
-    try:
-        m = importlib.import_module(module)
-    except ImportError:
-        return False
-    return getattr(m, "__file__", None) is not None
-
-
 def reexec_under_xvfb() -> None:
     if os.environ.get("DISPLAY") or os.environ.get("ECHOGUI_SCREENSHOTS_XVFB"):
         return
@@ -110,22 +96,18 @@ class Shooter:
 
 
 def offline_session(parent: Path):
-    """A session from the offline simulator: calibration capture, sweeps, raw cloud (+ calibration
-    and pose when those modules exist)."""
+    """A session from the offline simulator: calibration capture, its calibration, sweeps, raw cloud."""
+    from echogui.core.calibration import CalibrationParams, calibrate
     from echogui.core.reconstruction import ReconstructionParams, reconstruct
     from echogui.core.session import Session
     from echogui.devices.sim.capture import SimOptions, simulate_calibration, simulate_sweeps
 
     s = Session.create(parent, name="screenshots")
-    cal_capture, cal_truth = simulate_calibration(SimOptions())
+    cal_capture, _cal_truth = simulate_calibration(SimOptions())
     s.save_calibration_capture(cal_capture)
-    T_C_L = np.asarray(cal_truth["T_C_L"], float)
-    if available("echogui.core.calibration"):
-        from echogui.core.calibration import CalibrationParams, calibrate
-
-        result = calibrate(cal_capture, CalibrationParams())
-        s.save_calibration(result)
-        T_C_L = np.asarray(result.T_C_L)
+    result = calibrate(cal_capture, CalibrationParams())
+    s.save_calibration(result)
+    T_C_L = np.asarray(result.T_C_L)
     sweeps, _truth = simulate_sweeps(SimOptions())
     s.save_sweep_capture(sweeps, complete=True)
     s.save_raw_cloud(reconstruct(sweeps, T_C_L, ReconstructionParams()))
@@ -281,8 +263,6 @@ def estimate_and_review(sh: Shooter, live: bool) -> None:
         return
     est = w.pages["estimate"]
     sh.shot("estimate-ready")
-    if not est.run_button.isEnabled():
-        return  # core.estimate not available: the page says so
     est.run_button.click()
     sh.wait(lambda: len(est._stage_rows) >= 2 or c.pose is not None or not est.busy, 300, "estimate stages")
     sh.shot("estimate-running")
@@ -335,12 +315,10 @@ def main(argv=None) -> int:
     window.show()
     sh = Shooter(app, window, out)
     sh.pump(0.5)
-    live = not args.offline and all(available(m) for m in LIVE_MODULES)
     try:
-        if live:
+        if not args.offline:
             run_live(sh, tmp)
         else:
-            print("offline mode (missing: " + ", ".join(m for m in LIVE_MODULES if not available(m)) + ")")
             run_offline(sh, tmp / "sessions")
         window.settings_dialog()
         sh.pump(0.3)

@@ -33,7 +33,7 @@ def _fast(window) -> None:
 def _connect(window, qtbot) -> None:
     c = window.controller
     connect = window.pages["connect"]
-    assert connect.connect_button.isEnabled(), connect.unavailable.text()
+    assert connect.connect_button.isEnabled(), connect.state_label.text()
     connect.connect_button.click()
     qtbot.waitUntil(lambda: c.connected or "connect" in c.failures, timeout=90_000)
     assert c.connected, c.failures

@@ -8,23 +8,23 @@ Qt) inside `run`, so `echogui --help` and each command start fast.
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 
 from echogui import __version__
+from echogui.cli import (calibrate, estimate, evaluate_surface, evaluate_trials, preprocess, reconstruct, session,
+                         sim, simulate)
 from echogui.core.errors import InputError, NotConvergedError
 
-# sub-command -> module (in echogui.cli)
 COMMANDS = {
-    "calibrate": "calibrate",
-    "reconstruct": "reconstruct",
-    "preprocess": "preprocess",
-    "estimate": "estimate",
-    "evaluate-surface": "evaluate_surface",
-    "evaluate-trials": "evaluate_trials",
-    "session": "session",
-    "sim": "sim",
-    "simulate": "simulate",
+    "calibrate": calibrate,
+    "reconstruct": reconstruct,
+    "preprocess": preprocess,
+    "estimate": estimate,
+    "evaluate-surface": evaluate_surface,
+    "evaluate-trials": evaluate_trials,
+    "session": session,
+    "sim": sim,
+    "simulate": simulate,
 }
 
 
@@ -36,13 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"echogui {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, module_name in COMMANDS.items():
-        try:
-            module = importlib.import_module(f"echogui.cli.{module_name}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"echogui.cli.{module_name}":
-                raise
-            continue  # not built yet
+    for name, module in COMMANDS.items():
         p = sub.add_parser(name, help=module.HELP, description=module.HELP)
         module.add_arguments(p)
         p.set_defaults(_run=module.run)

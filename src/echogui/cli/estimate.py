@@ -46,7 +46,7 @@ def defer_open3d_plotly() -> None:
     def real():
         if sys.modules.get(name) is stub:
             del sys.modules[name]
-        return importlib.import_module(name)
+        return importlib.import_module("open3d.visualization.draw_plotly")
 
     def deferred(fn_name):
         def call(*a, **kw):

@@ -11,17 +11,9 @@ HELP = "run the simulated world (UR5e controller + RPLIDAR C1 on a pty) until in
 
 
 def add_arguments(p):
-    # Defined here rather than in world.py so that `echogui --help` need not import numpy.
-    p.add_argument("--phantom", default=None,
-                   help="shipped phantom name, 'standin' or 'none'; default: the default subject")
-    p.add_argument("--lidar-link", default=None, metavar="PATH",
-                   help="symlink to create for the C1's pseudo-terminal (default: a temporary path)")
-    p.add_argument("--robot-host", default="127.0.0.1", help="loopback address for the UR ports")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--patient-shift-m", type=float, nargs=2, default=(0.0, 0.0), metavar=("DX", "DY"))
-    p.add_argument("--patient-yaw-deg", type=float, default=0.0)
-    p.add_argument("--exit-on-stdin-eof", action="store_true",
-                   help="stop when stdin closes (a parent process that dies closes it)")
+    from echogui.devices.sim.options import add_arguments as sim_arguments
+
+    sim_arguments(p)
 
 
 def run(args) -> int:

@@ -143,7 +143,7 @@ def _stop_robot(robot, cause: BaseException | None = None) -> None:
     if isinstance(cause, RobotDisconnected) or isinstance(cause.__cause__ if cause else None, RobotDisconnected):
         return
     try:
-        if hasattr(robot, "fault") and isinstance(robot.fault(), RobotDisconnected):
+        if isinstance(robot.fault(), RobotDisconnected):
             return
         robot.stop()
     except Exception:  # the robot may itself be what failed; the error already says why
@@ -688,7 +688,7 @@ def _record_revolutions(robot, lidar, stop, revolutions: int, t_from: float, tim
     while flags < revolutions + 1:
         if _stopped(stop):
             raise AcquisitionAborted("stopped by the operator")
-        fault = robot.fault() if hasattr(robot, "fault") else None
+        fault = robot.fault()
         if fault is not None:
             raise fault
         b = lidar.read(0.05)

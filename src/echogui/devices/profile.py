@@ -25,6 +25,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+# The body the simulated world lies on the bed when the profile names none: one no template
+# was built from (devices.sim.scene's default too).
+DEFAULT_SUBJECT = "male_stocky"
+
 
 @dataclass(frozen=True)
 class DeviceProfile:
@@ -40,6 +44,13 @@ class DeviceProfile:
     def __post_init__(self):
         if self.kind not in ("simulated", "hardware"):
             raise ValueError(f"profile kind must be 'simulated' or 'hardware', not {self.kind!r}")
+
+    @property
+    def subject(self) -> str | None:
+        """The phantom the simulated world lies on the bed; None on hardware (a real patient)."""
+        if self.kind != "simulated":
+            return None
+        return self.phantom or DEFAULT_SUBJECT
 
 
 class WorldStartError(RuntimeError):

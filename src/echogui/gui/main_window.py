@@ -23,16 +23,20 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
+from echogui.core import phantoms
 from echogui.core.errors import InputError
+from echogui.core.planning import NOMINAL_T_C_L
+from echogui.devices.safety import SafetyConfig, SafetyEnvelope
 from echogui.gui.pages.calibrate import CalibratePage
 from echogui.gui.pages.connect import ConnectPage
 from echogui.gui.pages.estimate import EstimatePage
 from echogui.gui.pages.marker import MarkerPage
 from echogui.gui.pages.review import ReviewPage
 from echogui.gui.pages.sweeps import SweepsPage
-from echogui.gui.session_controller import SessionController, optional_import
+from echogui.gui.session_controller import SessionController
 from echogui.gui.settings import AppSettings, SettingsDialog, load_settings, save_settings
 from echogui.gui.status import StatusArea
+from echogui.gui.tasks import calibration_board_points, workcell_layout
 from echogui.gui.workers import TaskRunner
 from echogui.gui.wizard import Wizard
 
@@ -183,33 +187,20 @@ class MainWindow(QMainWindow):
         v = self.viewport
         if v is None:
             return
-        from echogui.gui.tasks import workcell_layout
-
         layout = workcell_layout(self.controller.devices)
-        phantoms = optional_import("echogui.core.phantoms")
-        bed = board = None
-        if phantoms is not None:
-            try:
-                bed, board = phantoms.load_bed(), phantoms.load_board()
-            except Exception:
-                log.exception("could not load the bed/board meshes; drawing boxes")
-        T_bed = np.asarray(getattr(layout, "T_B_bed", np.eye(4)), float)
-        if bed is not None:
-            v.show_bed(_apply(T_bed, bed.vertices), bed.faces)
-        else:
-            v.show_bed()
-        if board is not None and layout is not None:
-            v.show_mesh("board", _apply(np.asarray(layout.board_T_B, float), board.vertices), board.faces,
-                        color="#d9c8a9")
+        bed, board = phantoms.load_bed(), phantoms.load_board()
+        v.show_bed(_apply(layout.T_B_bed, bed.vertices), bed.faces)
+        v.show_mesh("board", _apply(layout.board_T_B, board.vertices), board.faces, color="#d9c8a9")
         self._show_safety_plane(self.controller.devices.envelope if self.controller.devices else None)
         v.view_isometric()
 
-    def _show_safety_plane(self, envelope) -> None:
+    def _show_safety_plane(self, envelope: SafetyEnvelope | None) -> None:
+        """The head-side plane of the gate in use (before Connect: the work cell's)."""
         if self.viewport is None:
             return
-        plane = safety_plane(envelope)
-        if plane is not None:
-            self.viewport.show_safety_plane(*plane)
+        cfg = envelope.config if envelope is not None else SafetyConfig(**workcell_layout(None).safety_hints())
+        self.viewport.show_safety_plane(np.asarray(cfg.head_plane_point_m, float),
+                                        np.asarray(cfg.head_plane_normal, float))
 
     @Slot()
     def _reset_camera(self) -> None:
@@ -240,8 +231,7 @@ class MainWindow(QMainWindow):
                 for layer in ("tcp", "scan_plane", "paths"):
                     self.viewport.clear_layer(layer)
         else:
-            h = d.lidar_health
-            self.status_area.lidar_health = getattr(h, "status_name", None) if h is not None else None
+            self.status_area.lidar_health = d.lidar_health.status_name
             self._setup_scene()
 
     @Slot(object)
@@ -253,7 +243,7 @@ class MainWindow(QMainWindow):
             return
         cal = self.controller.calibration
         # before a calibration the scan fan is drawn with the CAD mount (core.planning)
-        T_C_L = np.asarray(cal.T_C_L) if cal is not None else _nominal_T_C_L()
+        T_C_L = np.asarray(cal.T_C_L) if cal is not None else NOMINAL_T_C_L
         v.show_tcp(T, T_C_L)
 
     # --- sessions ------------------------------------------------------------------------
@@ -267,8 +257,6 @@ class MainWindow(QMainWindow):
                 self.viewport.clear_layer(layer)
             cap, cal = self.controller.calibration_capture, self.controller.calibration
             if cap is not None and cal is not None:
-                from echogui.gui.tasks import calibration_board_points
-
                 self.viewport.set_points("calibration_lines", calibration_board_points(cap, cal.T_C_L),
                                          point_size=2)
         if s is None:
@@ -449,47 +437,6 @@ def _copy_session(src: Path, dest: Path, ctx) -> Path:
     return dest
 
 
-def _nominal_T_C_L():
-    planning = optional_import("echogui.core.planning")
-    T = getattr(planning, "NOMINAL_T_C_L", None) if planning is not None else None
-    return None if T is None else np.asarray(T, float)
-
-
 def _apply(T: np.ndarray, vertices) -> np.ndarray:
     v = np.asarray(vertices, float)
     return v @ T[:3, :3].T + T[:3, 3]
-
-
-def safety_plane(envelope) -> tuple[np.ndarray, np.ndarray] | None:
-    """(point, normal) of the head-side safety plane from a SafetyEnvelope/SafetyConfig, if it has one."""
-    cfg = getattr(envelope, "config", envelope)
-    if cfg is None:
-        safety = optional_import("echogui.devices.safety")
-        if safety is None:
-            return None
-        try:
-            cfg = safety.SafetyConfig()
-        except Exception:
-            return None
-    for name in ("safety_plane", "head_plane", "plane"):
-        val = getattr(cfg, name, None)
-        if val is None:
-            continue
-        try:
-            if isinstance(val, (tuple, list)) and len(val) == 2:
-                a, b = np.asarray(val[0], float), np.asarray(val[1], float)
-                if a.shape == (3,) and b.shape == (3,):
-                    return a, b  # (point, normal)
-                if a.shape == (3,) and b.shape == ():
-                    return -float(b) * a / np.linalg.norm(a), a  # (normal, offset): n·x + d = 0
-            arr = np.asarray(val, float).ravel()
-            if arr.shape == (4,):
-                n = arr[:3] / np.linalg.norm(arr[:3])
-                return -arr[3] * n, n
-        except (TypeError, ValueError):
-            continue
-    for pn, nn in (("head_plane_point_m", "head_plane_normal"), ("plane_point_B", "plane_normal_B"),
-                   ("safety_plane_point", "safety_plane_normal")):
-        if getattr(cfg, pn, None) is not None and getattr(cfg, nn, None) is not None:
-            return np.asarray(getattr(cfg, pn), float), np.asarray(getattr(cfg, nn), float)
-    return None

@@ -17,26 +17,10 @@ import numpy as np
 from PySide6.QtCore import QObject, Signal
 
 from echogui.core.errors import InputError
+from echogui.core.session import Session
 from echogui.gui.settings import AppSettings
 
 log = logging.getLogger(__name__)
-
-
-def optional_import(module: str):
-    """A colleague's module, or None while it is not written yet (the page shows 'not available')."""
-    import importlib
-
-    try:
-        mod = importlib.import_module(module)
-    except ModuleNotFoundError as exc:
-        if exc.name and module.startswith(exc.name):
-            return None
-        raise
-    except ImportError:
-        log.exception("could not import %s", module)
-        return None
-    # A package folder without __init__.py yet imports as an empty namespace package.
-    return mod if getattr(mod, "__file__", None) else None
 
 
 @dataclass
@@ -125,11 +109,8 @@ class SessionController(QObject):
         """The live session, created on first need under the sessions folder."""
         if self.session is not None and not self.offline:
             return self.session
-        core_session = optional_import("echogui.core.session")
-        if core_session is None:
-            raise InputError("session storage (core.session) is not available")
         self._reset_data()
-        self.session = core_session.Session.create(self.settings.sessions_dir,
+        self.session = Session.create(self.settings.sessions_dir,
                                                    meta={"profile": self.settings.profile})
         self.offline = False
         self._attach_log(self.session.log_file)
@@ -142,8 +123,6 @@ class SessionController(QObject):
     def open_session(self, path: str | Path) -> list[str]:
         """Open a session folder offline. Raises InputError if it cannot be read at all;
         returns the problems of individual files (those are left out, the rest is shown)."""
-        from echogui.core.session import Session
-
         s = Session.open(path, strict=False)
         problems = list(s.problems)
         loaded: dict[str, Any] = {}
@@ -262,10 +241,8 @@ class SessionController(QObject):
         self.failures.pop("estimate", None)
         if self.pose is not None:
             self._save("pose", lambda s: s.save_pose(self.pose, params=params))
-            pts = _clean_points(result)
-            if pts is not None:
-                self.clean_points = pts
-                self._save("clean cloud", lambda s: s.save_clean_cloud(pts))
+            pts = self.clean_points = _clean_points(result)
+            self._save("clean cloud", lambda s: s.save_clean_cloud(pts))
         self.pose_changed.emit()
         self.changed.emit()
 
@@ -284,10 +261,8 @@ class SessionController(QObject):
             self.monitor = None
         self.devices = devices
         if devices is not None:
-            # The monitor only reads state (the driver locks that itself): it takes the bare
-            # driver, not the serialized one, so it never waits behind a command.
-            robot = getattr(devices.robot, "raw", devices.robot)
-            self.monitor = DeviceMonitor(devices.lidar, robot, parent=self)
+            # The monitor only reads state, which never waits behind a command (SerializedRobot).
+            self.monitor = DeviceMonitor(devices.lidar, devices.robot, parent=self)
             self.monitor.status.connect(self._on_status)
         self.devices_changed.emit()
         self.changed.emit()
@@ -330,7 +305,7 @@ class SessionController(QObject):
         """STOP: flag every running task, and tell the robot to stop without waiting here."""
         self.stop_event.set()
         robot = self.devices.robot if self.devices is not None else None
-        if robot is not None and hasattr(robot, "stop"):
+        if robot is not None:
             # robot.stop() goes over the network; a plain thread keeps the GUI responsive
             # even if the controller is slow to answer.
             threading.Thread(target=_safe_stop, args=(robot,), name="robot-stop", daemon=True).start()
@@ -359,7 +334,5 @@ def _safe_stop(robot) -> None:
         log.exception("robot.stop() failed")
 
 
-def _clean_points(result) -> np.ndarray | None:
-    pre = getattr(result, "preprocess", None)
-    pts = getattr(pre, "points", None)
-    return None if pts is None else np.asarray(pts, dtype=float)
+def _clean_points(result) -> np.ndarray:
+    return np.asarray(result.preprocess.points, dtype=float)

@@ -9,27 +9,22 @@ from __future__ import annotations
 import logging
 import threading
 import time
+import dataclasses
 from dataclasses import dataclass
-from dataclasses import replace as dataclasses_replace
 from typing import Any
 
 import numpy as np
 
-from echogui.gui.session_controller import DeviceSet, optional_import
+from echogui.core import calibration, geometry, planning, reconstruction
+from echogui.core import estimate as est
+from echogui.devices import acquisition, safety
+from echogui.devices import profile as profile_mod
+from echogui.devices.lidar import c1 as lidar_mod
+from echogui.devices.robot import ur as robot_mod
+from echogui.devices.robot.serialized import SerializedRobot
+from echogui.gui.session_controller import DeviceSet
 
 log = logging.getLogger(__name__)
-
-DEVICE_MODULES = {
-    "lidar driver": "echogui.devices.lidar.c1",
-    "robot driver": "echogui.devices.robot.ur",
-    "safety envelope": "echogui.devices.safety",
-}
-SIM_MODULES = {"simulated world": "echogui.devices.profile"}
-
-
-def missing_modules(names: dict[str, str]) -> list[str]:
-    return [f"{label} ({mod})" for label, mod in names.items() if optional_import(mod) is None]
-
 
 def _call_progress(ctx, stage: str):
     """Adapter: acquisition may report progress(k, K), progress(fraction) or progress(stage, fraction)."""
@@ -49,38 +44,18 @@ def _call_progress(ctx, stage: str):
 # --- Connect ------------------------------------------------------------------------------
 
 
-def make_profile(settings):
-    profile_mod = optional_import("echogui.devices.profile")
-    if profile_mod is None:
-        return None
+def make_profile(settings) -> profile_mod.DeviceProfile:
     # Simulated: the world picks its loopback host; the hardware robot IP only applies to hardware.
     kw = dict(kind=settings.profile, serial_port=settings.serial_port or None,
               robot_host=settings.robot_host if settings.profile == "hardware" else None)
     if settings.phantom:
         kw["phantom"] = settings.phantom
-    try:
-        return profile_mod.DeviceProfile(**kw)
-    except TypeError:  # a profile without some optional field
-        kw.pop("phantom", None)
-        return profile_mod.DeviceProfile(**kw)
+    return profile_mod.DeviceProfile(**kw)
 
 
-def safety_kwargs(devices_or_world=None) -> dict:
-    """SafetyConfig arguments for this work cell (SafetyConfig's own defaults describe another)."""
-    world = getattr(devices_or_world, "world", devices_or_world)
-    layout = None
-    for attr in ("layout", "workcell_layout"):
-        layout = layout or getattr(world, attr, None)
-    if layout is None:
-        planning = optional_import("echogui.core.planning")
-        layout = None if planning is None else planning.DEFAULT_LAYOUT
-    if layout is None or not hasattr(layout, "safety_hints"):
-        return {}
-    return dict(layout.safety_hints())
-
-
-def safety_envelope(safety_mod, settings, world=None):
-    return safety_mod.SafetyEnvelope(safety_mod.SafetyConfig(**safety_kwargs(world)))
+def safety_envelope() -> safety.SafetyEnvelope:
+    """The gate for this work cell (SafetyConfig's own defaults describe another)."""
+    return safety.SafetyEnvelope(safety.SafetyConfig(**planning.DEFAULT_LAYOUT.safety_hints()))
 
 
 def approach_envelope(devices: DeviceSet, surface_points: np.ndarray | None):
@@ -89,54 +64,19 @@ def approach_envelope(devices: DeviceSet, surface_points: np.ndarray | None):
     necessarily inside; once the surface is measured, that box is replaced by the measured
     surface as an obstacle (min_clearance above every scanned point) — the rest of the
     envelope (workspace, head plane, bed, speeds, joints) stays as it is."""
-    safety = optional_import("echogui.devices.safety")
     if surface_points is None or len(surface_points) == 0:
         return devices.envelope
-    import dataclasses
-
     cfg = dataclasses.replace(devices.envelope.config, body_box_min_m=None, body_box_max_m=None)
     env = safety.SafetyEnvelope(cfg)
     env.update_obstacles(np.asarray(surface_points, float))
     return env
 
 
-class SerializedRobot:
-    """The robot driver with one lock around every call from the app's threads.
-
-    ur_rtde's control interface is not meant to be driven from two threads at once, yet STOP
-    must reach the robot while a capture thread is using it. Every method call goes through
-    this lock; the capture loops call the driver in short pieces (`wait(0.01)`, `progress()`),
-    so a STOP from another thread gets the lock within a few milliseconds and is never
-    interleaved with a half-sent command. Attributes (`history`, `host`) are passed through.
-    """
-
-    def __init__(self, robot):
-        object.__setattr__(self, "_robot", robot)
-        object.__setattr__(self, "_lock", threading.RLock())
-
-    @property
-    def raw(self):
-        return self._robot
-
-    def __getattr__(self, name):
-        val = getattr(self._robot, name)
-        if not callable(val):
-            return val
-        lock = self._lock
-
-        def locked(*args, **kw):
-            with lock:
-                return val(*args, **kw)
-
-        locked.__name__ = name
-        return locked
-
-
 def robot_stale_after_s(settings) -> float | None:
     """The driver's stale-state limit. On the simulated profile the world shares the host's
     cores with the app (and, in CI, with other jobs): a state gap there is the scheduler, not a
     lost cable, so the limit is wider. None: the driver's own default (hardware)."""
-    value = float(getattr(settings, "robot_stale_after_s", 0.0) or 0.0)
+    value = float(settings.robot_stale_after_s)
     if value > 0:
         return value
     return 1.5 if settings.profile == "simulated" else None
@@ -144,18 +84,11 @@ def robot_stale_after_s(settings) -> float | None:
 
 def connect_devices(settings, ctx) -> DeviceSet:
     """Start the simulated world (simulated profile), open the LiDAR, connect the robot."""
-    lidar_mod = optional_import("echogui.devices.lidar.c1")
-    robot_mod = optional_import("echogui.devices.robot.ur")
-    safety_mod = optional_import("echogui.devices.safety")
-    missing = missing_modules(DEVICE_MODULES) + (missing_modules(SIM_MODULES) if settings.profile == "simulated" else [])
-    if missing:
-        raise RuntimeError("not available: " + ", ".join(missing))
     ds = DeviceSet()
     ds.profile = make_profile(settings)
     try:
         if settings.profile == "simulated":
             ctx.progress("starting the simulated world", 0.05)
-            profile_mod = optional_import("echogui.devices.profile")
             ds.world = profile_mod.start_world(ds.profile)
             port, host = ds.world.lidar_port, ds.world.robot_host
         else:
@@ -178,7 +111,7 @@ def connect_devices(settings, ctx) -> DeviceSet:
         robot = robot_mod.URRobot(host) if stale is None else robot_mod.URRobot(host, stale_after_s=stale)
         ds.robot = SerializedRobot(robot)
         ds.robot.connect(timeout_s=10.0)
-        ds.envelope = safety_envelope(safety_mod, settings, ds.world)
+        ds.envelope = safety_envelope()
         ds.info = {"lidar_port": str(port), "robot_host": str(host), "lidar_info": ds.lidar_info,
                    "lidar_health": ds.lidar_health}
         ctx.progress("connected", 1.0)
@@ -195,32 +128,21 @@ def disconnect_devices(devices: DeviceSet, ctx) -> None:
 # --- Calibrate ------------------------------------------------------------------------------
 
 
-def acquisition_params(settings):
-    """devices.acquisition.AcquisitionParams from the operator settings (None = its defaults)."""
-    import dataclasses
-
-    acquisition = optional_import("echogui.devices.acquisition")
-    if acquisition is None or not hasattr(acquisition, "AcquisitionParams"):
-        return None
-    base = acquisition.AcquisitionParams()
-    names = {f.name for f in dataclasses.fields(base)}
+def acquisition_params(settings) -> acquisition.AcquisitionParams:
+    """devices.acquisition.AcquisitionParams from the operator settings (0 = its default)."""
     kw = {}
-    transfer = float(getattr(settings, "transfer_speed_mm_s", 0.0) or 0.0)
-    if transfer > 0 and "move_speed_m_s" in names:
-        kw["move_speed_m_s"] = transfer / 1000.0
-    acc = float(getattr(settings, "transfer_acc_mm_s2", 0.0) or 0.0)
-    if acc > 0 and "move_acc_m_s2" in names:
-        kw["move_acc_m_s2"] = acc / 1000.0
-    revs = int(getattr(settings, "calibration_revolutions", 0) or 0)
-    if revs > 0 and "revolutions_per_pose" in names:
-        kw["revolutions_per_pose"] = revs
-    return dataclasses.replace(base, **kw)
+    if settings.transfer_speed_mm_s > 0:
+        kw["move_speed_m_s"] = settings.transfer_speed_mm_s / 1000.0
+    if settings.transfer_acc_mm_s2 > 0:
+        kw["move_acc_m_s2"] = settings.transfer_acc_mm_s2 / 1000.0
+    if int(settings.calibration_revolutions) > 0:
+        kw["revolutions_per_pose"] = int(settings.calibration_revolutions)
+    return dataclasses.replace(acquisition.AcquisitionParams(), **kw)
 
 
 def _with_params(kwargs: dict, settings) -> dict:
-    params = acquisition_params(settings) if settings is not None else None
-    if params is not None:
-        kwargs["params"] = params
+    if settings is not None:
+        kwargs["params"] = acquisition_params(settings)
     return kwargs
 
 
@@ -233,9 +155,8 @@ NO_SCAN_TO_RETREAT = ("The probe is near the patient and no scan of the body is 
 
 def tcp_now(devices: DeviceSet | None, fallback=None) -> np.ndarray | None:
     """The robot's TCP pose from its state stream (no command is sent), else `fallback`."""
-    robot = getattr(devices, "robot", None)
     try:
-        return np.asarray(getattr(robot, "raw", robot).state().T_B_C, float)
+        return np.asarray(devices.robot.state().T_B_C, float)
     except Exception:
         return None if fallback is None else np.asarray(fallback, float)
 
@@ -243,8 +164,7 @@ def tcp_now(devices: DeviceSet | None, fallback=None) -> np.ndarray | None:
 def retreat_distance(devices: DeviceSet | None, T_B_C: np.ndarray | None, settings=None) -> float | None:
     """How far the probe must back out along its axis before the transfer gate accepts where it
     is: 0.0 when it is clear already, None when no retreat along the axis gets it clear."""
-    acquisition = optional_import("echogui.devices.acquisition")
-    if devices is None or devices.envelope is None or T_B_C is None or acquisition is None:
+    if devices is None or devices.envelope is None or T_B_C is None:
         return 0.0
     params = acquisition_params(settings) if settings is not None else acquisition.AcquisitionParams()
     target = acquisition.retreat_target(devices.envelope, np.asarray(T_B_C, float), params)
@@ -257,8 +177,7 @@ def clear_of_the_body(devices: DeviceSet, surface_points, stop: threading.Event,
     pre-contact pose) that takes a retreat along the probe axis, approved against the scanned
     surface; only with `allow_retreat` (the operator confirmed it), else a clear refusal.
     Returns the distance retreated (m)."""
-    acquisition = optional_import("echogui.devices.acquisition")
-    if devices.robot is None or devices.envelope is None or not hasattr(devices.envelope, "check_pose"):
+    if devices.robot is None or devices.envelope is None:
         return 0.0
     params = acquisition_params(settings) if settings is not None else acquisition.AcquisitionParams()
     st = devices.robot.state()
@@ -282,33 +201,12 @@ class CalibrationRun:
     board_points_B: np.ndarray | None  # the LiDAR lines on the board, mapped with the result
 
 
-def board_pose_guess(devices: DeviceSet, T_B_C: np.ndarray | None, standoff_m: float) -> np.ndarray:
-    """Where the board is: the simulated world knows it; on hardware it lies under the TCP."""
-    for attr in ("board_T_B", "T_B_board"):
-        T = getattr(devices.world, attr, None) if devices.world is not None else None
-        if T is not None:
-            return np.asarray(T, dtype=float)
-    T = np.eye(4)
-    if T_B_C is not None:
-        T[:3, 3] = np.asarray(T_B_C)[:3, 3] - np.array([0.0, 0.0, standoff_m])
-    return T
-
-
 def run_calibration(devices: DeviceSet, session, settings, T_B_C_now, stop: threading.Event, ctx,
                     n_poses: int = 20, retreat: bool = False, surface_points=None) -> CalibrationRun:
-    planning = optional_import("echogui.core.planning")
-    acquisition = optional_import("echogui.devices.acquisition")
-    calibration = optional_import("echogui.core.calibration")
     if clear_of_the_body(devices, surface_points, stop, ctx, settings, allow_retreat=retreat) > 0:
         T_B_C_now = None  # the tour starts where the retreat ended
-    world_board = getattr(devices.world, "board_T_B", None)
-    layout = workcell_layout(devices)
-    if world_board is not None:
-        board_T_B = np.asarray(world_board, float)  # the world (or hardware profile) says where it is
-    elif layout is not None:
-        board_T_B = layout.board_T_B
-    else:
-        board_T_B = board_pose_guess(devices, T_B_C_now, 0.35)
+    # the simulated world says where it put the board; on hardware the work cell's layout does
+    board_T_B = devices.world.board_T_B if devices.world is not None else planning.DEFAULT_LAYOUT.board_T_B
     ctx.progress("planning the poses", 0.0)
     poses = np.asarray(planning.calibration_poses(board_T_B, n=n_poses, seed=0))
     if T_B_C_now is None and devices.robot is not None:
@@ -327,21 +225,13 @@ def run_calibration(devices: DeviceSet, session, settings, T_B_C_now, stop: thre
     return CalibrationRun(result, capture, diversity, calibration_board_points(capture, result.T_C_L))
 
 
-def workcell_layout(devices: DeviceSet | None):
-    """The work-cell layout (bed, board, chest region): the simulated world's, else the default."""
-    world = getattr(devices, "world", None)
-    for attr in ("layout", "workcell_layout"):
-        lay = getattr(world, attr, None)
-        if lay is not None:
-            return lay
-    planning = optional_import("echogui.core.planning")
-    return None if planning is None else planning.DEFAULT_LAYOUT
+def workcell_layout(devices: DeviceSet | None) -> planning.WorkcellLayout:
+    """The work-cell layout (bed, board, chest region); the simulated world is built on it too."""
+    return planning.DEFAULT_LAYOUT
 
 
 def calibration_board_points(capture: dict, T_C_L: np.ndarray, max_points: int = 6000) -> np.ndarray:
     """Each pose's in-sector returns mapped into {B}: the lines the LiDAR drew on the board."""
-    from echogui.core import geometry
-
     angle = np.asarray(capture["angle_deg"], float)
     rng = np.asarray(capture["range_m"], float)
     idx = np.asarray(capture["pose_index"], int)
@@ -355,9 +245,6 @@ def calibration_board_points(capture: dict, T_C_L: np.ndarray, max_points: int =
 
 
 def load_calibration_file(path: str):
-    calibration = optional_import("echogui.core.calibration")
-    if calibration is None:
-        raise RuntimeError("core.calibration is not available")
     return calibration.load_calibration(path)
 
 
@@ -371,29 +258,17 @@ class PlannedSweeps:
     approved: list  # ApprovedMotion or None per path
 
 
-def chest_region_guess(devices: DeviceSet, settings):
-    for attr in ("chest_region_B", "chest_region"):
-        r = getattr(devices.world, attr, None) if devices.world is not None else None
-        if r is not None:
-            return r
-    planning = optional_import("echogui.core.planning")
-    return planning.chest_region(workcell_layout(devices))
-
-
 def plan_sweeps(devices: DeviceSet, T_C_L: np.ndarray, settings, ctx) -> PlannedSweeps:
-    planning = optional_import("echogui.core.planning")
-    safety = optional_import("echogui.devices.safety")
-    region = chest_region_guess(devices, settings)
+    region = planning.chest_region(workcell_layout(devices))
     paths = planning.sweep_paths(region, np.asarray(T_C_L), clearance_m=settings.clearance_mm / 1000.0,
                                  speed_m_s=settings.sweep_speed_mm_s / 1000.0)
-    acquisition = optional_import("echogui.devices.acquisition")
-    acc = acquisition_params(settings).sweep_acc_m_s2 if acquisition is not None else 0.10
+    acc = acquisition_params(settings).sweep_acc_m_s2
     verdicts, approved = [], []
     for p in paths:
         try:
             m = devices.envelope.approve_linear(p.T_start, p.T_end, p.speed_m_s, acc)
         except safety.SafetyViolation as exc:
-            verdicts.append((False, list(getattr(exc, "reasons", [str(exc)]))))
+            verdicts.append((False, list(exc.reasons)))
             approved.append(None)
         else:
             verdicts.append((True, []))
@@ -412,8 +287,6 @@ class SweepRun:
 def live_points(block, robot, T_C_L: np.ndarray, sector_deg=(135.0, 225.0)) -> np.ndarray:
     """A LiDAR block mapped into {B} for display only, with the robot poses at its timestamps
     (the reconstruction proper is done from the saved capture afterwards)."""
-    from echogui.core import geometry
-
     angle = np.asarray(block.angle_deg, float)
     rng = np.asarray(block.range_m, float)
     t = np.asarray(block.t, float)
@@ -437,8 +310,6 @@ def run_sweeps(devices: DeviceSet, session, paths, T_C_L, stop: threading.Event,
                live_hz: float = 10.0, settings=None, retreat: bool = False, surface_points=None) -> SweepRun:
     """Retreat from near the body first if the operator confirmed it (`retreat`, with the
     scanned surface to check it against), then the sweeps, then the reconstruction."""
-    acquisition = optional_import("echogui.devices.acquisition")
-    reconstruction = optional_import("echogui.core.reconstruction")
     clear_of_the_body(devices, surface_points, stop, ctx, settings, allow_retreat=retreat)
     pending: list = []
     last = [0.0]
@@ -465,7 +336,7 @@ def run_sweeps(devices: DeviceSet, session, paths, T_C_L, stop: threading.Event,
                                                       **_with_params({}, settings))
     except acquisition.AcquisitionError as exc:
         # Abort, STOP, LiDAR unplugged, protective stop: keep what was captured, if anything.
-        if not getattr(exc, "partial", False):
+        if not exc.partial:
             raise
         complete, message = False, str(exc)
         log.warning("sweeps ended early, keeping the partial capture: %s", message)
@@ -478,7 +349,6 @@ def run_sweeps(devices: DeviceSet, session, paths, T_C_L, stop: threading.Event,
 
 
 def reconstruct_offline(sweeps: dict, T_C_L, ctx):
-    reconstruction = optional_import("echogui.core.reconstruction")
     ctx.progress("reconstructing", 0.0)
     return reconstruction.reconstruct(sweeps, T_C_L, reconstruction.ReconstructionParams())
 
@@ -492,35 +362,21 @@ def simulated_subject(settings) -> str | None:
     The default method registers every shipped body as an atlas; on the simulated profile the
     patient *is* one of them, and leaving it in would show the operator an estimate better than
     any real patient gets (the accuracy benchmark leaves it out the same way)."""
-    if settings.profile != "simulated":
-        return None
-    if settings.phantom:
-        return settings.phantom
-    from echogui.devices.sim.scene import default_phantom_name
-
-    return default_phantom_name()
+    return make_profile(settings).subject
 
 
 def estimate_params(template: str = "auto", head_axis: str = "+y", anterior_axis: str = "+z",
                     standoff_m: float | None = None, exclude_subject: str | None = None):
-    est = optional_import("echogui.core.estimate")
-    params = est.EstimateParams()
+    params = est.EstimateParams(template=template, head_axis=head_axis, anterior_axis=anterior_axis)
     if exclude_subject:
-        params = dataclasses_replace(params, registration=dataclasses_replace(
+        params = dataclasses.replace(params, registration=dataclasses.replace(
             params.registration, atlas_exclude=(exclude_subject,)))
-    kw = {"template": template, "head_axis": head_axis, "anterior_axis": anterior_axis}
-    import dataclasses
-
-    fields = {f.name for f in dataclasses.fields(params)}
-    params = dataclasses.replace(params, **{k: v for k, v in kw.items() if k in fields})
-    if standoff_m is not None and hasattr(params, "probe") and dataclasses.is_dataclass(params.probe):
-        if "standoff_m" in {f.name for f in dataclasses.fields(params.probe)}:
-            params = dataclasses.replace(params, probe=dataclasses.replace(params.probe, standoff_m=standoff_m))
+    if standoff_m is not None:
+        params = dataclasses.replace(params, probe=dataclasses.replace(params.probe, standoff_m=standoff_m))
     return params
 
 
 def run_estimate(points: np.ndarray, params, ctx):
-    est = optional_import("echogui.core.estimate")
 
     def progress(stage, fraction):
         ctx.progress(stage, fraction)
@@ -537,18 +393,10 @@ def run_estimate(points: np.ndarray, params, ctx):
 # --- Review & move --------------------------------------------------------------------------
 
 
-def precontact_T(pose: dict) -> np.ndarray | None:
-    for key in ("precontact_pose", "T_B_precontact", "pre_contact_pose"):
-        if key in pose:
-            return np.asarray(pose[key], float)
-    return None
-
-
 def precontact_from_pose(pose: dict, standoff_m: float) -> np.ndarray:
     """Pre-contact TCP pose: the probe pose backed off along the outward normal."""
-    T = precontact_T(pose)
-    if T is not None:
-        return T
+    if "precontact_pose" in pose:  # written by core.estimate
+        return np.asarray(pose["precontact_pose"], float)
     T = np.array(pose["probe_pose"], dtype=float)
     n = np.asarray(pose["probe_normal"], float)
     T[:3, 3] = np.asarray(pose["probe_point_m"], float) + standoff_m * n / np.linalg.norm(n)
@@ -561,9 +409,6 @@ def move_to(devices: DeviceSet, T_target: np.ndarray, speed_m_s: float, stop: th
     moves (devices.acquisition.move_to_pose: up to a safe height, across, down to 10 cm before
     the target along its tool axis, in along the axis). True when arrived, False on STOP.
     Raises the acquisition's PlanRefused (nothing moved) or AcquisitionError (a robot fault)."""
-    import dataclasses
-
-    acquisition = optional_import("echogui.devices.acquisition")
     envelope = approach_envelope(devices, surface_points)
     params = acquisition_params(settings) if settings is not None else acquisition.AcquisitionParams()
     params = dataclasses.replace(params, move_speed_m_s=float(speed_m_s))

@@ -19,6 +19,8 @@ from typing import Any, Callable
 import numpy as np
 from PySide6.QtCore import QObject, QThread, QTimer, Signal, Slot
 
+from echogui.devices.interfaces import Lidar, Robot
+
 log = logging.getLogger(__name__)
 
 # Every QThread this module starts, so teardown (and the test fixture) can find stragglers.
@@ -322,8 +324,8 @@ class TaskRunner(QObject):
 # ---------------------------------------------------------------------------------------
 
 
-def read_device_status(lidar: Any, robot: Any) -> dict:
-    """One status snapshot; every field optional because drivers differ and may fail."""
+def read_device_status(lidar: Lidar | None, robot: Robot | None) -> dict:
+    """One status snapshot; a device that fails to answer is reported as lost, with why."""
     out: dict = {"t": time.monotonic(), "lidar": None, "robot": None}
     if lidar is not None:
         # Only counters: a request (get_health) would share the serial line with a running
@@ -331,41 +333,28 @@ def read_device_status(lidar: Any, robot: Any) -> dict:
         d: dict = {"connected": True}
         try:
             st = lidar.stats()
-            d["scanning"] = bool(getattr(st, "scanning", False))
-            d["samples_per_s"] = float(getattr(st, "samples_per_s", 0.0))
-            d["rpm"] = float(getattr(st, "rpm", 0.0))
-            err = getattr(st, "error", None)
-            if err:
-                d["connected"] = False
-                d["error"] = str(err)
-            is_open = getattr(lidar, "is_open", True)
-            if not (is_open() if callable(is_open) else is_open):
-                d["connected"] = False
-                d.setdefault("error", "port closed")
+            d.update(scanning=st.scanning, samples_per_s=st.samples_per_s, rpm=st.rpm)
+            if st.error:
+                d.update(connected=False, error=st.error)
+            elif not lidar.is_open:
+                d.update(connected=False, error="port closed")
         except Exception as exc:
-            d["connected"] = False
-            d["error"] = _one_line(exc)
+            d.update(connected=False, error=_one_line(exc))
         out["lidar"] = d
     if robot is not None:
         r: dict = {"connected": True}
         try:
             s = robot.state()
-            r["connected"] = bool(getattr(s, "connected", True))
-            r["robot_mode"] = str(getattr(s, "robot_mode_name", getattr(s, "robot_mode", "?")))
-            r["safety_mode"] = str(getattr(s, "safety_mode_name", getattr(s, "safety_mode", "?")))
-            r["protective_stop"] = bool(getattr(s, "protective_stopped", False))
-            r["emergency_stop"] = bool(getattr(s, "emergency_stopped", False))
-            T = getattr(s, "T_B_C", None)
-            if T is not None:
-                r["T_B_C"] = np.asarray(T, dtype=float).copy()
-            fault = robot.fault() if hasattr(robot, "fault") else None
+            r.update(connected=s.connected, robot_mode=s.robot_mode_name, safety_mode=s.safety_mode_name,
+                     protective_stop=s.protective_stopped, emergency_stop=s.emergency_stopped,
+                     T_B_C=np.array(s.T_B_C, dtype=float))
+            fault = robot.fault()
             if fault is not None:
                 r["fault"] = _one_line(fault)
-            if not r["connected"]:
+            if not s.connected:
                 r["error"] = "robot connection lost"
         except Exception as exc:
-            r["connected"] = False
-            r["error"] = _one_line(exc)
+            r.update(connected=False, error=_one_line(exc))
         out["robot"] = r
     return out
 
@@ -373,7 +362,7 @@ def read_device_status(lidar: Any, robot: Any) -> dict:
 class _MonitorWorker(QObject):
     status = Signal(object)
 
-    def __init__(self, lidar: Any, robot: Any, period_ms: int):
+    def __init__(self, lidar: Lidar, robot: Robot, period_ms: int):
         super().__init__()
         self._lidar, self._robot, self._period = lidar, robot, period_ms
         self._timer: QTimer | None = None
@@ -406,7 +395,7 @@ class DeviceMonitor(QObject):
     status = Signal(object)
     _shutdown = Signal()
 
-    def __init__(self, lidar: Any, robot: Any, period_ms: int = 200, parent: QObject | None = None):
+    def __init__(self, lidar: Lidar, robot: Robot, period_ms: int = 200, parent: QObject | None = None):
         super().__init__(parent)
         self._thread = QThread()
         self._thread.setObjectName("device-monitor")

@@ -29,8 +29,6 @@ import errno
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
-
 import numpy as np
 import serial
 
@@ -39,61 +37,10 @@ from .errors import (LidarDisconnected, LidarError, LidarHealthError, LidarPortE
                      LidarPortNotFound, LidarProtocolError, LidarStateError, LidarStreamStopped,
                      LidarTimeout)
 from .ports import find_c1_port
+from .samples import LidarConf, LidarHealth, LidarInfo, LidarStats, SampleBlock
 
 __all__ = ["RPLidarC1", "SampleBlock", "LidarInfo", "LidarHealth", "LidarConf", "LidarStats",
            "find_c1_port"]
-
-LidarInfo = P.DeviceInfo
-LidarHealth = P.Health
-ScanMode = P.ScanMode
-
-
-@dataclass(frozen=True)
-class LidarConf:
-    mode_count: int
-    typical_mode: int
-    modes: tuple[P.ScanMode, ...]
-
-
-@dataclass
-class SampleBlock:
-    """Consecutive samples. `range_m` 0 means no return; `t` is host `time.monotonic()` seconds."""
-    t: np.ndarray
-    angle_deg: np.ndarray
-    range_m: np.ndarray
-    quality: np.ndarray
-    start_flag: np.ndarray
-
-    def __len__(self) -> int:
-        return self.t.shape[0]
-
-    @staticmethod
-    def concat(blocks: list["SampleBlock"]) -> "SampleBlock":
-        if len(blocks) == 1:
-            return blocks[0]
-        return SampleBlock(*(np.concatenate([getattr(b, f) for b in blocks])
-                             for f in ("t", "angle_deg", "range_m", "quality", "start_flag")))
-
-
-@dataclass(frozen=True)
-class LidarStats:
-    scanning: bool
-    samples: int  # decoded since start_scan
-    revolutions: int  # completed revolutions (start flags after the first)
-    samples_per_s: float  # arrival rate over the last second
-    rpm: float  # from the last few revolutions; 0 until two start flags were seen
-    bytes_received: int
-    dropped_bytes: int
-    bad_nodes: int
-    angle_rejects: int
-    resyncs: int
-    queue_overflow_samples: int  # dropped because nobody called read()
-    error: str | None
-    scan_mode: str = "standard"  # 'standard' or 'dense' (what the stream carries)
-    bad_capsules: int = 0  # dense: rejected where a capsule was expected (sync, checksum, angle)
-    checksum_errors: int = 0  # dense: of those, failed only the checksum
-    dropped_capsules: int = 0  # dense: valid but undecodable (no contiguous successor, reset, step)
-
 
 _ENOTTY_LIKE = (errno.ENOTTY, errno.EINVAL)
 

@@ -19,6 +19,7 @@ import numpy as np
 
 from echogui.core.geometry import make_T, transform_points
 from echogui.core.planning import DEFAULT_LAYOUT, WorkcellLayout
+from echogui.devices.profile import DEFAULT_SUBJECT
 
 MISS = -1
 
@@ -163,7 +164,7 @@ def available_phantoms() -> list[str]:
     return list_phantoms() + ["standin"]
 
 
-DEFAULT_PHANTOM = "male_stocky"  # a body no template was built from
+DEFAULT_PHANTOM = DEFAULT_SUBJECT  # a body no template was built from
 
 
 def default_phantom_name() -> str:

@@ -247,8 +247,7 @@ def run(args) -> int:
 
 
 def main(argv=None) -> int:
-    # The options are defined once, in the (import-light) command-line module.
-    from echogui.cli.sim import add_arguments
+    from echogui.devices.sim.options import add_arguments
 
     ap = argparse.ArgumentParser(prog="python -m echogui.devices.sim",
                                  description="The simulated world: UR5e controller + RPLIDAR C1 + ray-cast scene")

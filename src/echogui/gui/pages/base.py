@@ -27,13 +27,6 @@ class Page(QWidget):
             help_label.setWordWrap(True)
             help_label.setStyleSheet("color: #555;")
             self.layout_.addWidget(help_label)
-        self.unavailable = QLabel()
-        self.unavailable.setWordWrap(True)
-        self.unavailable.setObjectName("unavailable")
-        self.unavailable.setStyleSheet("background: #fff3bf; border: 1px solid #fab005; padding: 6px;")
-        self.unavailable.setTextInteractionFlags(Qt.TextSelectableByMouse)
-        self.unavailable.hide()
-        self.layout_.addWidget(self.unavailable)
         self.retreat_box: QMessageBox | None = None  # open while asking to retreat from the body
         self.retreat_confirm_button = None
         self._retreat_start = None
@@ -71,7 +64,7 @@ class Page(QWidget):
             c.error.emit(f"Cannot start {what}", tasks.NO_SCAN_TO_RETREAT)
             return
         params = tasks.acquisition_params(c.settings)
-        speed = 1000.0 * getattr(params, "retreat_speed_m_s", 0.05)
+        speed = 1000.0 * params.retreat_speed_m_s
         box = QMessageBox(QMessageBox.Warning, "Retreat first?",
                           "The probe is near the patient (for instance at the pre-contact pose), where the safety "
                           f"envelope refuses the transfer to {what}.\n\n"
@@ -97,14 +90,6 @@ class Page(QWidget):
             start(True)
         else:
             self.controller.message.emit("Not started: the probe stays where it is")
-
-    def show_unavailable(self, missing: list[str]) -> None:
-        if missing:
-            self.unavailable.setText("Not available yet: " + ", ".join(missing)
-                                     + ". The rest of this page works; the missing part is disabled.")
-            self.unavailable.show()
-        else:
-            self.unavailable.hide()
 
     def on_enter(self) -> None:
         """Called when the page becomes current: refresh from the controller, set the view."""

@@ -10,14 +10,10 @@ import numpy as np
 from PySide6.QtCore import Slot
 from PySide6.QtWidgets import QCheckBox, QHBoxLayout, QProgressBar, QPushButton
 
+from echogui.core.calibration import CalibrationResult, DiversityReport
 from echogui.gui import tasks
 from echogui.gui.pages.base import Page, wrapped_label
 from echogui.gui.plots import CalibrationPlots
-from echogui.gui.session_controller import optional_import
-
-MODULES = {"calibration": "echogui.core.calibration", "pose planning": "echogui.core.planning",
-           "acquisition": "echogui.devices.acquisition"}
-
 
 def age_text(created_utc: str | None) -> str:
     if not created_utc:
@@ -89,20 +85,15 @@ class CalibratePage(Page):
         controller.calibration_changed.connect(self._show_current)
         self._refresh()
 
-    def missing(self) -> list[str]:
-        return tasks.missing_modules(MODULES)
-
     @Slot()
     def _refresh(self, *_):
-        missing = self.missing()
-        self.show_unavailable(missing)
         c = self.controller
         busy = self.busy
-        self.run_button.setEnabled(c.connected and not missing and self.board_placed.isChecked() and not busy)
+        self.run_button.setEnabled(c.connected and self.board_placed.isChecked() and not busy)
         self.cancel_button.setEnabled(busy)
         self.accept_button.setEnabled(self.pending is not None and not busy)
         last = c.settings.last_calibration
-        ok_last = bool(last) and Path(last).is_file() and optional_import("echogui.core.calibration") is not None
+        ok_last = bool(last) and Path(last).is_file()
         self.reuse_button.setEnabled(ok_last and not busy)
         if ok_last:
             try:
@@ -122,11 +113,8 @@ class CalibratePage(Page):
         self._show_current()
         if self.viewport is not None:
             # the board and the robot above it, not the whole work cell
-            layout = tasks.workcell_layout(self.controller.devices)
-            board = getattr(layout, "board_T_B", None)
-            if board is not None:
-                c = np.asarray(board, float)[:3, 3]
-                self.viewport.focus_on(np.vstack([c, c + [0.0, 0.0, 0.35]]), radius_m=0.55)
+            c = tasks.workcell_layout(self.controller.devices).board_T_B[:3, 3]
+            self.viewport.focus_on(np.vstack([c, c + [0.0, 0.0, 0.35]]), radius_m=0.55)
 
     @Slot()
     def _show_current(self) -> None:
@@ -143,15 +131,13 @@ class CalibratePage(Page):
                 pts = tasks.calibration_board_points(self.controller.calibration_capture, result.T_C_L)
                 self.viewport.set_points("calibration_lines", pts, point_size=2)
 
-    def show_report(self, result, diversity=None) -> None:
-        self.plots.show_result(result.per_pose_rms_m, getattr(result, "residuals_m", None),
-                               getattr(result, "overall_rms_m", None), getattr(result, "outlier_poses", ()))
+    def show_report(self, result: CalibrationResult, diversity: DiversityReport | None = None) -> None:
+        self.plots.show_result(result.per_pose_rms_m, result.residuals_m, result.overall_rms_m, result.outlier_poses)
         st = np.asarray(result.sigma_translation_m, float) * 1000.0
         sr = np.asarray(result.sigma_rotation_deg, float)
         rms = np.asarray(result.per_pose_rms_m, float) * 1000.0
-        degeneracy = getattr(result, "degeneracy", None)
-        findings = _findings(degeneracy) + (_findings(diversity) if diversity is not None else [])
-        outliers = list(getattr(result, "outlier_poses", []) or [])
+        findings = _findings(result.degeneracy) + (list(diversity.findings) if diversity is not None else [])
+        outliers = list(result.outlier_poses)
         lines = [
             f"<b>Overall RMS {1000.0 * result.overall_rms_m:.2f} mm</b> — per pose mean {rms.mean():.2f} mm "
             f"(range {rms.min():.2f}–{rms.max():.2f} mm), {result.n_poses_used} poses, {result.n_inliers} inliers",
@@ -254,17 +240,9 @@ class CalibratePage(Page):
         self._refresh()
 
 
-def _findings(obj) -> list[str]:
-    if obj is None:
-        return []
-    if isinstance(obj, dict):
-        f = obj.get("findings", [])
-        if not f and obj.get("ok") is False:
-            f = [str(obj.get("advice", "degenerate"))]
-        return [str(x) for x in f]
-    if isinstance(obj, (list, tuple)):
-        return [str(x) for x in obj]
-    f = getattr(obj, "findings", None)
-    if f is not None:
-        return [str(x) for x in f]
-    return [str(obj)]
+def _findings(degeneracy: dict) -> list[str]:
+    """What the pose-diversity check of a calibration found (CALIBRATION.json's `degeneracy`)."""
+    found = [str(x) for x in degeneracy.get("findings", [])]
+    if not found and degeneracy.get("ok") is False:
+        found = [str(degeneracy.get("advice", "degenerate"))]
+    return found

@@ -7,6 +7,7 @@ from functools import partial
 from PySide6.QtCore import Signal, Slot
 from PySide6.QtWidgets import QFormLayout, QHBoxLayout, QMessageBox, QProgressBar, QPushButton
 
+from echogui.devices.lidar.samples import LidarHealth, LidarInfo
 from echogui.gui import tasks
 from echogui.gui.pages.base import Page, wrapped_label
 
@@ -70,12 +71,6 @@ class ConnectPage(Page):
         controller.devices_changed.connect(self._refresh)
         self._refresh()
 
-    def missing(self) -> list[str]:
-        m = tasks.missing_modules(tasks.DEVICE_MODULES)
-        if self.controller.settings.profile == "simulated":
-            m += tasks.missing_modules(tasks.SIM_MODULES)
-        return m
-
     @Slot()
     def _refresh(self) -> None:
         s = self.controller.settings
@@ -83,19 +78,15 @@ class ConnectPage(Page):
             self.profile_label.setText("simulated world" + (f" (subject {s.phantom})" if s.phantom else ""))
         else:
             self.profile_label.setText(f"hardware — LiDAR {s.serial_port or 'auto-detect'}, robot {s.robot_host}")
-        missing = self.missing()
-        self.show_unavailable(missing)
         busy = self.busy
         connected = self.controller.connected
-        self.connect_button.setEnabled(not missing and not connected and not busy)
+        self.connect_button.setEnabled(not connected and not busy)
         self.disconnect_button.setEnabled(connected and not busy)
         d = self.controller.devices
         if d is not None:
             info = d.info
-            self.lidar_label.setText(f"{info.get('lidar_port', '?')} — {_describe(d.lidar_info)}; "
-                                     f"health {_describe(d.lidar_health)}")
-            if d.robot is not None and hasattr(d.robot, "host"):
-                self.robot_label.setText(f"{d.robot.host} — connected")
+            self.lidar_label.setText(f"{info.get('lidar_port', '?')} — {_describe_info(d.lidar_info)}; "
+                                     f"health {_describe_health(d.lidar_health)}")
             self.robot_label.setText(f"{info.get('robot_host', '?')} — connected")
             self.state_label.setText("Connected. Continue with Calibrate.")
         elif not busy:
@@ -207,12 +198,9 @@ def _recover(robot, ctx) -> None:
     robot.recover_protective_stop()
 
 
-def _describe(obj) -> str:
-    if obj is None:
-        return "?"
-    if hasattr(obj, "status_name"):
-        return str(obj.status_name) + (f" (error code {obj.error_code})" if getattr(obj, "error_code", 0) else "")
-    if hasattr(obj, "firmware"):
-        return (f"model {getattr(obj, 'model', '?')}, firmware {obj.firmware}, hardware "
-                f"{getattr(obj, 'hardware', '?')}, serial {getattr(obj, 'serial_hex', '?')}")
-    return str(obj)
+def _describe_info(info: LidarInfo) -> str:
+    return f"model {info.model}, firmware {info.firmware}, hardware {info.hardware}, serial {info.serial_hex}"
+
+
+def _describe_health(health: LidarHealth) -> str:
+    return health.status_name + (f" (error code {health.error_code})" if health.error_code else "")

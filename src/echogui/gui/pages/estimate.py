@@ -21,7 +21,6 @@ from PySide6.QtWidgets import (
 from echogui.gui import tasks
 from echogui.gui.pages.base import Page, wrapped_label
 
-MODULES = {"estimate": "echogui.core.estimate"}
 AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
 LAYERS = (("raw", "raw cloud"), ("preprocessed", "preprocessed"), ("aligned_template", "aligned template"),
           ("shape_model", "fitted shape model"), ("probe", "p_S, normal and probe frame"))
@@ -92,9 +91,6 @@ class EstimatePage(Page):
         controller.pose_changed.connect(self._show_results)
         self._refresh()
 
-    def missing(self) -> list[str]:
-        return tasks.missing_modules(MODULES)
-
     def params_dict(self) -> dict:
         return {"template": self.template.currentText(), "head_axis": self.head_axis.currentText(),
                 "anterior_axis": self.anterior_axis.currentText(),
@@ -103,10 +99,8 @@ class EstimatePage(Page):
 
     @Slot()
     def _refresh(self, *_):
-        missing = self.missing()
-        self.show_unavailable(missing)
         has_cloud = self.controller.raw_cloud is not None
-        self.run_button.setEnabled(has_cloud and not missing and not self.busy)
+        self.run_button.setEnabled(has_cloud and not self.busy)
         self.run_button.setText("Reprocess" if self.controller.pose is not None else "Run estimate")
         self.cancel_button.setEnabled(self.busy)
 
@@ -198,13 +192,13 @@ class EstimatePage(Page):
         how = method_text(pose)
         if how:
             lines.append(how)
-        timings = getattr(r, "timings", None) if r is not None else None
+        timings = r.timings if r is not None else None
         if timings:
             # the stages, not every sub-step and CPU counter (those are in the session's pose.json)
             main = {k.removesuffix("_s"): v for k, v in dict(timings).items()
                     if "." not in k and "_cpu" not in k}
             lines.append("Timings: " + ", ".join(f"{k} {_num(v, 2)} s" for k, v in main.items()))
-        stages = getattr(getattr(r, "preprocess", None), "stages", None) if r is not None else None
+        stages = r.preprocess.stages if r is not None else None
         if stages:
             lines.append("Preprocessing: " + " → ".join(f"{s.name} {s.count:,}" for s in stages))
         self.results.setText("<br>".join(lines))
@@ -216,13 +210,10 @@ class EstimatePage(Page):
             return
         r = c.estimate_result
         if r is not None:
-            pre = getattr(getattr(r, "preprocess", None), "points", None)
-            if pre is not None:
-                v.set_points("preprocessed", pre, point_size=2)
-            aligned = getattr(getattr(r, "registration", None), "aligned_points", None)
-            if aligned is not None:
-                v.set_points("aligned_template", aligned, point_size=2)
-            sm = (getattr(getattr(r, "registration", None), "info", None) or {}).get("shape_model") or {}
+            v.set_points("preprocessed", r.preprocess.points, point_size=2)
+            if r.registration.aligned_points is not None:
+                v.set_points("aligned_template", r.registration.aligned_points, point_size=2)
+            sm = (r.registration.info or {}).get("shape_model") or {}
             if sm.get("used") and sm.get("vertices_B") is not None:
                 v.set_points("shape_model", sm["vertices_B"], point_size=6)  # ~300 hm08 chest vertices
             else:

@@ -11,10 +11,6 @@ from PySide6.QtWidgets import QHBoxLayout, QProgressBar, QPushButton
 from echogui.gui import tasks
 from echogui.gui.pages.base import Page, ThrottledText, wrapped_label
 
-MODULES = {"sweep planning": "echogui.core.planning", "acquisition": "echogui.devices.acquisition",
-           "reconstruction": "echogui.core.reconstruction"}
-
-
 class SweepsPage(Page):
     step = "sweeps"
     title = "Sweeps"
@@ -77,15 +73,10 @@ class SweepsPage(Page):
         self.points_label.setText("")
         self._refresh()
 
-    def missing(self) -> list[str]:
-        return tasks.missing_modules(MODULES)
-
     @Slot()
     def _refresh(self, *_):
-        missing = self.missing()
-        self.show_unavailable(missing)
         c = self.controller
-        can = c.connected and c.calibration is not None and not missing
+        can = c.connected and c.calibration is not None
         busy = self.busy
         self.plan_button.setEnabled(can and not busy)
         approved = self.plan is not None and all(ok for ok, _ in self.plan.verdicts)
@@ -117,7 +108,7 @@ class SweepsPage(Page):
             a, b = np.asarray(path.T_start)[:3, 3], np.asarray(path.T_end)[:3, 3]
             length = 1000.0 * np.linalg.norm(b - a)
             text = "approved" if ok else "REFUSED: " + "; ".join(reasons)
-            lines.append(f"Sweep {i + 1}: {length:.0f} mm at {1000 * getattr(path, 'speed_m_s', 0):.0f} mm/s — {text}")
+            lines.append(f"Sweep {i + 1}: {length:.0f} mm at {1000 * path.speed_m_s:.0f} mm/s — {text}")
         self.verdict.setText("<br>".join(lines))
         if self.viewport is not None:
             ends = [(np.asarray(p.T_start)[:3, 3], np.asarray(p.T_end)[:3, 3], ok)

@@ -1,0 +1,20 @@
+"""The simulated world's command-line options, shared by `echogui sim` and
+`python -m echogui.devices.sim`. Import-light on purpose (no numpy, no Open3D): `echogui
+--help` builds every sub-command's parser."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--phantom", default=None,
+                   help="shipped phantom name, 'standin' or 'none'; default: the default subject")
+    p.add_argument("--lidar-link", default=None, metavar="PATH",
+                   help="symlink to create for the C1's pseudo-terminal (default: a temporary path)")
+    p.add_argument("--robot-host", default="127.0.0.1", help="loopback address for the UR ports")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--patient-shift-m", type=float, nargs=2, default=(0.0, 0.0), metavar=("DX", "DY"))
+    p.add_argument("--patient-yaw-deg", type=float, default=0.0)
+    p.add_argument("--exit-on-stdin-eof", action="store_true",
+                   help="stop when stdin closes (a parent process that dies closes it)")
