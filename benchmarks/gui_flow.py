@@ -92,9 +92,7 @@ class StageClock:
 
 def effective_settings(settings) -> dict:
     """The speeds and counts the run used (a 0 in the settings is the acquisition default)."""
-    from echogui.gui.tasks import acquisition_params
-
-    p = acquisition_params(settings)
+    p = settings.acquisition_params()
     return {"sweep_speed_mm_s": settings.sweep_speed_mm_s,
             "transfer_speed_mm_s": round(1000 * p.move_speed_m_s, 1),
             "transfer_acc_mm_s2": round(1000 * p.move_acc_m_s2, 1),

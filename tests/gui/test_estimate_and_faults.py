@@ -58,30 +58,29 @@ def test_cancel_estimate(window, qtbot, tmp_path):
 
 
 def test_device_faults_give_one_clear_message_each(window, qtbot):
-    from echogui.gui.session_controller import DeviceSet
+    from echogui.workflow.status import DeviceStatus, LidarStatus, RobotStatus
 
-    c = window.controller
-    c.devices = DeviceSet()  # snapshots are fed in by hand below (the monitor would poll devices)
-    ok = {"robot": {"connected": True, "robot_mode": "RUNNING", "safety_mode": "NORMAL",
-                    "T_B_C": np.eye(4)}, "lidar": {"connected": True, "scanning": False}}
-    c._on_status(ok)
+    c = window.controller  # snapshots are fed in by hand (no devices: the monitor would poll them)
+    robot = RobotStatus(True, "RUNNING", "NORMAL", T_B_C=np.eye(4))
+    ok = DeviceStatus(0.0, LidarStatus(True, scanning=False), robot)
+    c.show_status(ok)
     assert not window.banner.isVisible()
-    unplugged = {"robot": ok["robot"], "lidar": {"connected": False, "error": "serial port vanished"}}
-    c._on_status(unplugged)
+    unplugged = DeviceStatus(0.1, LidarStatus(False, error="serial port vanished"), robot)
+    c.show_status(unplugged)
     assert window.banner.isVisible() and "LiDAR" in window.banner_label.text()
     assert "unplugged" in window.banner_label.text()
     n = len(window.error_boxes)
-    c._on_status(unplugged)  # the same fault at the next poll: no second dialog
+    c.show_status(unplugged)  # the same fault at the next poll: no second dialog
     assert len(window.error_boxes) == n
-    pstop = {"robot": {**ok["robot"], "protective_stop": True, "safety_mode": "PROTECTIVE_STOP"}, "lidar": ok["lidar"]}
-    c._on_status(pstop)
+    pstop = DeviceStatus(0.2, ok.lidar, RobotStatus(True, "RUNNING", "PROTECTIVE_STOP", protective_stop=True,
+                                                    T_B_C=np.eye(4)))
+    c.show_status(pstop)
     assert "Protective stop" in window.banner_label.text()
     assert "PROTECTIVE_STOP" in window.status_area.robot.text()
     assert window.pages["connect"].recover_button.isVisibleTo(window.pages["connect"])  # a way out is offered
     # the app stays usable: STOP still works
     with qtbot.waitSignal(window.stop_requested, timeout=1000):
         window.stop_button.click()
-    c.devices = None
 
 
 def test_method_line_says_whether_the_shape_model_moved_the_point():

@@ -38,7 +38,7 @@ def _connect(window, qtbot) -> None:
     qtbot.waitUntil(lambda: c.connected or "connect" in c.failures, timeout=90_000)
     assert c.connected, c.failures
     assert c.devices.world.alive()
-    qtbot.waitUntil(lambda: (window.status_area.last_snapshot or {}).get("robot") is not None, timeout=10_000)
+    qtbot.waitUntil(lambda: getattr(window.status_area.last_snapshot, "robot", None) is not None, timeout=10_000)
 
 
 def _reuse_calibration(window, tmp_path) -> None:
@@ -191,9 +191,9 @@ def test_bedside_flow_to_the_precontact_pose(window, qtbot):
 
 
 def devices_envelope_ok(c, T) -> bool:
-    from echogui.gui.tasks import approach_envelope
+    from echogui.workflow.move import approach_envelope
 
-    env = approach_envelope(c.devices, c.clean_points if c.clean_points is not None else c.raw_points)
+    env = approach_envelope(c.devices.envelope, c.surface_points())
     verdict = env.check_pose(T)
     assert verdict.ok, verdict.reasons
     return True
@@ -297,7 +297,7 @@ def test_new_sweeps_from_the_precontact_pose_retreat_along_the_probe_axis_first(
 
     from echogui.core.reconstruction import RawCloud
     from echogui.devices.acquisition import PlanRefused
-    from echogui.gui import tasks
+    from echogui.workflow.move import clear_of_the_body, move_to_pose, tcp_now
 
     c = window.controller
     _fast(window)
@@ -315,8 +315,8 @@ def test_new_sweeps_from_the_precontact_pose_retreat_along_the_probe_axis_first(
 
     def go():
         try:
-            done["ok"] = tasks.move_to(c.devices, T_pre, 0.2, threading.Event(), _NullCtx(),
-                                       surface_points=surface, settings=c.settings)
+            done["ok"] = move_to_pose(c.devices, T_pre, speed_m_s=0.2, surface_points=surface,
+                                      params=c.settings.acquisition_params())
         except Exception as exc:  # reported by the assertion below
             done["error"] = exc
 
@@ -324,10 +324,10 @@ def test_new_sweeps_from_the_precontact_pose_retreat_along_the_probe_axis_first(
     t.start()
     qtbot.waitUntil(lambda: not t.is_alive(), timeout=120_000)
     assert done.get("ok"), done
-    T_now = tasks.tcp_now(c.devices)
+    T_now = tcp_now(c.devices)
     assert np.linalg.norm(T_now[:3, 3] - T_pre[:3, 3]) < 0.002
     with pytest.raises(PlanRefused, match="retreat"):  # never silently: the operator is asked first
-        tasks.clear_of_the_body(c.devices, surface, threading.Event(), _NullCtx(), c.settings)
+        clear_of_the_body(c.devices, surface, params=c.settings.acquisition_params())
 
     # Start: a question, not a refusal; Cancel keeps the robot still
     sw.start_button.click()
@@ -338,7 +338,7 @@ def test_new_sweeps_from_the_precontact_pose_retreat_along_the_probe_axis_first(
     box.button(box.StandardButton.Cancel).click()
     qtbot.waitUntil(lambda: sw.retreat_box is None, timeout=5000)
     assert not sw.busy and "sweeps" not in c.failures
-    assert np.linalg.norm(tasks.tcp_now(c.devices)[:3, 3] - T_pre[:3, 3]) < 0.001
+    assert np.linalg.norm(tcp_now(c.devices)[:3, 3] - T_pre[:3, 3]) < 0.001
 
     # Start again and confirm: retreat along the probe axis, then the sweep's transfer passes
     stages = []
@@ -365,16 +365,3 @@ def test_new_sweeps_from_the_precontact_pose_retreat_along_the_probe_axis_first(
     sw.abort_button.click()
     qtbot.waitUntil(lambda: not sw.busy, timeout=60_000)
     assert "sweeps" not in c.failures, c.failures
-
-
-class _NullCtx:
-    def progress(self, stage, fraction):
-        pass
-
-    def data(self, obj):
-        pass
-
-    cancelled = False
-
-    def check(self):
-        pass

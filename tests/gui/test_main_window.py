@@ -167,14 +167,13 @@ def test_default_speeds_come_from_one_place(qtbot, settings):
     from echogui.core.planning import DEFAULT_SWEEP_SPEED_M_S, sweep_paths
     from echogui.devices.acquisition import AcquisitionParams
     from echogui.gui.settings import AppSettings, SettingsDialog
-    from echogui.gui.tasks import acquisition_params
 
     s = AppSettings()
     assert s.sweep_speed_mm_s == 1000 * DEFAULT_SWEEP_SPEED_M_S == 50.0
     import inspect
 
     assert inspect.signature(sweep_paths).parameters["speed_m_s"].default == DEFAULT_SWEEP_SPEED_M_S
-    assert acquisition_params(s) == AcquisitionParams()
+    assert s.acquisition_params() == AcquisitionParams()
     d = AcquisitionParams()
     assert d.revolutions_per_pose == 10 and d.move_speed_m_s == 0.20
     dlg = SettingsDialog(s)

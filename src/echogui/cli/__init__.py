@@ -11,8 +11,8 @@ import argparse
 import sys
 
 from echogui import __version__
-from echogui.cli import (calibrate, estimate, evaluate_surface, evaluate_trials, preprocess, reconstruct, session,
-                         sim, simulate)
+from echogui.cli import (calibrate, estimate, evaluate_surface, evaluate_trials, exam, preprocess, reconstruct,
+                         session, sim, simulate)
 from echogui.core.errors import InputError, NotConvergedError
 
 COMMANDS = {
@@ -25,6 +25,7 @@ COMMANDS = {
     "session": session,
     "sim": sim,
     "simulate": simulate,
+    "exam": exam,
 }
 
 

@@ -80,7 +80,18 @@ class Session:
         while path.exists():
             k += 1
             path = parent / f"{base}-{k}"
-        path.mkdir()
+        return cls.create_at(path, name, meta)
+
+    @classmethod
+    def create_at(cls, path: str | Path, name: str | None = None, meta: dict | None = None) -> "Session":
+        """A new session in the folder `path`, which must not exist yet or be empty
+        (InputError otherwise: an existing examination is never written into)."""
+        path = Path(path)
+        if path.exists() and (not path.is_dir() or any(path.iterdir())):
+            raise InputError("the session folder exists and is not empty", path)
+        if not path.parent.is_dir():
+            raise InputError("the folder for the session does not exist", path.parent)
+        path.mkdir(exist_ok=True)
         from echogui import __version__
 
         manifest = {

@@ -629,7 +629,7 @@ def plan_retreat(near_envelope, clear_envelope, T_from, q_from,
     accepts (see `retreat_target`), or None when T_from is already clear.
 
     `near_envelope` approves the move itself: the gate the probe came in with (the scanned
-    body surface as the obstacle, `gui.tasks.approach_envelope`), since the ordinary gate
+    body surface as the obstacle, `workflow.move.approach_envelope`), since the ordinary gate
     refuses any path that starts inside its body region. Raises PlanRefused (nothing moves)
     with a message for the operator when there is no such pose or the gate refuses the path."""
     target = retreat_target(clear_envelope, T_from, params)

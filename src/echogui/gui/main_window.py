@@ -25,7 +25,7 @@ from PySide6.QtWidgets import (
 
 from echogui.core import phantoms
 from echogui.core.errors import InputError
-from echogui.core.planning import NOMINAL_T_C_L
+from echogui.core.planning import DEFAULT_LAYOUT, NOMINAL_T_C_L
 from echogui.devices.safety import SafetyConfig, SafetyEnvelope
 from echogui.gui.pages.calibrate import CalibratePage
 from echogui.gui.pages.connect import ConnectPage
@@ -36,9 +36,10 @@ from echogui.gui.pages.sweeps import SweepsPage
 from echogui.gui.session_controller import SessionController
 from echogui.gui.settings import AppSettings, SettingsDialog, load_settings, save_settings
 from echogui.gui.status import StatusArea
-from echogui.gui.tasks import calibration_board_points, workcell_layout
 from echogui.gui.workers import TaskRunner
 from echogui.gui.wizard import Wizard
+from echogui.workflow.calibrate import board_points_B
+from echogui.workflow.status import DeviceStatus
 
 log = logging.getLogger(__name__)
 
@@ -187,18 +188,23 @@ class MainWindow(QMainWindow):
         v = self.viewport
         if v is None:
             return
-        layout = workcell_layout(self.controller.devices)
+        layout = self._layout()
         bed, board = phantoms.load_bed(), phantoms.load_board()
         v.show_bed(_apply(layout.T_B_bed, bed.vertices), bed.faces)
         v.show_mesh("board", _apply(layout.board_T_B, board.vertices), board.faces, color="#d9c8a9")
         self._show_safety_plane(self.controller.devices.envelope if self.controller.devices else None)
         v.view_isometric()
 
+    def _layout(self):
+        """The work cell: the connected devices', else the default the simulated world uses."""
+        d = self.controller.devices
+        return d.layout if d is not None else DEFAULT_LAYOUT
+
     def _show_safety_plane(self, envelope: SafetyEnvelope | None) -> None:
         """The head-side plane of the gate in use (before Connect: the work cell's)."""
         if self.viewport is None:
             return
-        cfg = envelope.config if envelope is not None else SafetyConfig(**workcell_layout(None).safety_hints())
+        cfg = envelope.config if envelope is not None else SafetyConfig(**self._layout().safety_hints())
         self.viewport.show_safety_plane(np.asarray(cfg.head_plane_point_m, float),
                                         np.asarray(cfg.head_plane_normal, float))
 
@@ -235,10 +241,9 @@ class MainWindow(QMainWindow):
             self._setup_scene()
 
     @Slot(object)
-    def _on_status(self, snap: dict) -> None:
+    def _on_status(self, snap: DeviceStatus) -> None:
         v = self.viewport
-        robot = snap.get("robot") or {}
-        T = robot.get("T_B_C")
+        T = None if snap.robot is None else snap.robot.T_B_C
         if v is None or T is None:
             return
         cal = self.controller.calibration
@@ -257,7 +262,7 @@ class MainWindow(QMainWindow):
                 self.viewport.clear_layer(layer)
             cap, cal = self.controller.calibration_capture, self.controller.calibration
             if cap is not None and cal is not None:
-                self.viewport.set_points("calibration_lines", calibration_board_points(cap, cal.T_C_L),
+                self.viewport.set_points("calibration_lines", board_points_B(cap, cal.T_C_L),
                                          point_size=2)
         if s is None:
             self.session_label.setText("No session")

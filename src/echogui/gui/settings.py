@@ -24,6 +24,9 @@ from PySide6.QtWidgets import (
 )
 
 from echogui.core.planning import DEFAULT_SWEEP_SPEED_M_S
+from echogui.devices.acquisition import AcquisitionParams
+from echogui.devices.profile import DeviceProfile
+from echogui.workflow.exam import ExamOptions
 
 ORGANISATION = "echogui"
 APPLICATION = "echogui"
@@ -36,11 +39,12 @@ class AppSettings:
     serial_port: str = ""  # empty = auto-detect the CP210x
     robot_host: str = "192.168.1.10"
     phantom: str = ""  # simulated world: empty = the world's default subject
-    clearance_mm: float = 100.0  # d_safe between the LiDAR sweep and the body
+    # the defaults are the workflow's (workflow.exam.ExamOptions), shown in mm
+    clearance_mm: float = 1000.0 * ExamOptions.clearance_m  # d_safe between the LiDAR sweep and the body
     # the planner's sweep speed (core.planning.DEFAULT_SWEEP_SPEED_M_S, which says why 50 mm/s)
     sweep_speed_mm_s: float = 1000.0 * DEFAULT_SWEEP_SPEED_M_S
-    move_speed_mm_s: float = 50.0
-    standoff_mm: float = 50.0  # pre-contact stand-off along the normal (core.probe_pose default)
+    move_speed_mm_s: float = 1000.0 * ExamOptions.move_speed_m_s
+    standoff_mm: float = 1000.0 * ExamOptions.standoff_m  # pre-contact stand-off along the normal
     # robot transfers between calibration poses / to a sweep start, and LiDAR revolutions a
     # calibration pose: 0 = devices.acquisition.AcquisitionParams' defaults (the one place
     # they are set, with their reasons)
@@ -58,13 +62,34 @@ class AppSettings:
         self.recent_sessions = [p] + [r for r in self.recent_sessions if r != p]
         del self.recent_sessions[MAX_RECENT:]
 
+    def device_profile(self) -> DeviceProfile:
+        # Simulated: the world picks its loopback host; the robot IP only applies to hardware.
+        hardware = self.profile == "hardware"
+        return DeviceProfile(kind=self.profile, serial_port=self.serial_port or None,
+                             robot_host=self.robot_host if hardware else None, phantom=self.phantom or None)
+
+    def acquisition_params(self) -> AcquisitionParams:
+        """devices.acquisition.AcquisitionParams with the operator's overrides (0 = its default)."""
+        kw = {}
+        if self.transfer_speed_mm_s > 0:
+            kw["move_speed_m_s"] = self.transfer_speed_mm_s / 1000.0
+        if self.transfer_acc_mm_s2 > 0:
+            kw["move_acc_m_s2"] = self.transfer_acc_mm_s2 / 1000.0
+        if int(self.calibration_revolutions) > 0:
+            kw["revolutions_per_pose"] = int(self.calibration_revolutions)
+        return dataclasses.replace(AcquisitionParams(), **kw)
+
+    def exam_options(self, template: str = "auto", head_axis: str = "+y", anterior_axis: str = "+z") -> ExamOptions:
+        """These settings in the workflow's terms (SI units), with the Estimate page's choices."""
+        return ExamOptions(profile=self.device_profile(), acquisition=self.acquisition_params(),
+                           clearance_m=self.clearance_mm / 1000.0, sweep_speed_m_s=self.sweep_speed_mm_s / 1000.0,
+                           template=template, head_axis=head_axis, anterior_axis=anterior_axis,
+                           standoff_m=self.standoff_mm / 1000.0, move_speed_m_s=self.move_speed_mm_s / 1000.0,
+                           robot_stale_after_s=self.robot_stale_after_s or None)
+
 
 def acquisition_defaults() -> dict:
     """What a 0 in the transfer / revolution settings stands for (AcquisitionParams' defaults)."""
-    try:
-        from echogui.devices.acquisition import AcquisitionParams
-    except ImportError:  # devices not installed: the dialog still opens
-        return {"transfer_speed_mm_s": float("nan"), "calibration_revolutions": float("nan")}
     p = AcquisitionParams()
     return {"transfer_speed_mm_s": 1000.0 * p.move_speed_m_s, "transfer_acc_mm_s2": 1000.0 * p.move_acc_m_s2,
             "calibration_revolutions": float(p.revolutions_per_pose)}

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 from PySide6.QtCore import Slot
 from PySide6.QtWidgets import QFrame, QGridLayout, QLabel, QSizePolicy, QWidget
 from scipy.spatial.transform import Rotation
+
+from echogui.workflow.status import DeviceStatus
 
 OK, WARN, BAD, OFF = "#2f9e44", "#f08c00", "#e03131", "#868e96"
 GOOD_SAFETY = {"NORMAL", "REDUCED", "1", "2", "SAFETY_MODE_NORMAL", "SAFETY_MODE_REDUCED"}
@@ -42,8 +42,8 @@ class StatusArea(QFrame):
 
         # the pose changes with every poll while the robot moves; 2 Hz is readable and cheap
         self.tcp_text = ThrottledText(self.tcp, hz=2.0)
-        self.last_snapshot: dict | None = None
-        self.lidar_health: str | None = None  # read once at connect (see workers.read_device_status)
+        self.last_snapshot: DeviceStatus | None = None
+        self.lidar_health: str | None = None  # read once at connect (the status snapshot has counters only)
         self.show_disconnected()
 
     def show_disconnected(self) -> None:
@@ -54,42 +54,31 @@ class StatusArea(QFrame):
         self.tcp.setText("—")
 
     @Slot(object)
-    def update_status(self, snap: dict | None) -> None:
+    def update_status(self, snap: DeviceStatus) -> None:
         self.last_snapshot = snap
-        if not snap:
-            self.show_disconnected()
-            return
-        lidar = snap.get("lidar")
+        lidar = snap.lidar
         if lidar is None:
             self.lidar.setText(f"{_dot(OFF)} not connected")
-        elif not lidar.get("connected", False):
-            self.lidar.setText(f"{_dot(BAD)} {_short(lidar.get('error', 'lost'))}")
-            self.lidar.setToolTip(str(lidar.get("error", "")))
+        elif not lidar.connected:
+            self.lidar.setText(f"{_dot(BAD)} {_short(lidar.error or 'lost')}")
+            self.lidar.setToolTip(lidar.error)
         else:
             health = self.lidar_health or "?"
-            colour = OK if str(health).lower() == "good" else WARN
-            if lidar.get("scanning"):
-                rate_s = (f"scanning {lidar.get('samples_per_s', 0) / 1000:.1f} kS/s, "
-                          f"{lidar.get('rpm', 0) / 60:.1f} Hz")
-            else:
-                rate_s = "idle"
+            colour = OK if health.lower() == "good" else WARN
+            rate_s = f"scanning {lidar.samples_per_s / 1000:.1f} kS/s, {lidar.rpm / 60:.1f} Hz" if lidar.scanning else "idle"
             self.lidar.setText(f"{_dot(colour)} health {health}, {rate_s}")
-        robot = snap.get("robot")
+        robot = snap.robot
         if robot is None:
             self.robot.setText(f"{_dot(OFF)} not connected")
             self.tcp.setText("—")
-        elif not robot.get("connected", False):
-            self.robot.setText(f"{_dot(BAD)} {_short(robot.get('error', 'lost'))}")
-            self.robot.setToolTip(str(robot.get("error", "")))
+        elif not robot.connected:
+            self.robot.setText(f"{_dot(BAD)} {_short(robot.error or 'lost')}")
+            self.robot.setToolTip(robot.error)
         else:
-            safety = str(robot.get("safety_mode", "?"))
-            colour = OK if safety.upper() in GOOD_SAFETY else BAD
-            self.robot.setText(f"{_dot(colour)} mode {robot.get('robot_mode', '?')}, safety {safety}")
-            T = robot.get("T_B_C")
-            if T is not None:
-                T = np.asarray(T, float)
-                p = 1000.0 * T[:3, 3]
-                rv = np.rad2deg(Rotation.from_matrix(T[:3, :3]).as_rotvec())
+            colour = OK if robot.safety_mode.upper() in GOOD_SAFETY else BAD
+            self.robot.setText(f"{_dot(colour)} mode {robot.robot_mode}, safety {robot.safety_mode}")
+            if robot.T_B_C is not None:
+                p = 1000.0 * robot.T_B_C[:3, 3]
+                rv = np.rad2deg(Rotation.from_matrix(robot.T_B_C[:3, :3]).as_rotvec())
                 self.tcp_text.set(f"({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) mm  rotvec ({rv[0]:.1f}, {rv[1]:.1f}, "
                                   f"{rv[2]:.1f})°")
-        self._t = time.monotonic()

@@ -14,12 +14,14 @@ import threading
 import time
 import traceback
 import weakref
+from functools import partial
 from typing import Any, Callable
-
-import numpy as np
 from PySide6.QtCore import QObject, QThread, QTimer, Signal, Slot
 
 from echogui.devices.interfaces import Lidar, Robot
+from echogui.workflow.child_process import ChildFailed, one_line, run_in_child
+from echogui.workflow.control import Stopped
+from echogui.workflow.status import DeviceStatus, read_status
 
 log = logging.getLogger(__name__)
 
@@ -36,10 +38,6 @@ def running_threads() -> list[QThread]:
         except RuntimeError:  # C++ side already deleted
             pass
     return out
-
-
-class Cancelled(Exception):
-    """Raised inside a task when the operator cancelled it (not an error)."""
 
 
 class TaskContext:
@@ -73,109 +71,30 @@ class TaskContext:
 
     def check(self) -> None:
         if self.cancel_event.is_set():
-            raise Cancelled()
+            raise Stopped()
 
 
-# ---------------------------------------------------------------------------------------
-# Computations in a child process
-#
-# open3d (pybind11) keeps the GIL for the whole of a call such as FGR or Poisson: run on a
-# QThread, one call froze the event loop for ~2 s (benchmarks/gui_latency.py). Heavy
-# computations therefore run in a spawned process; the QThread only relays its messages.
+class Step:
+    """A workflow step as a task: `fn(*args, progress=ctx.progress, stop=..., **kwargs)`.
 
+    `stop`: the token the step honours (default: the runner's cancel flag; motion steps get
+    the controller's STOP event). `live_data`: the name of the step's callback argument that
+    hands intermediate data to the GUI thread (ctx.data). `in_child`: run it in a child
+    process (`workflow.child_process`; fn and args picklable)."""
 
-class _ChildContext:
-    """TaskContext's interface inside the child process, speaking through a queue."""
+    def __init__(self, fn: Callable, *args, stop: threading.Event | None = None, live_data: str | None = None,
+                 in_child: bool = False, **kwargs):
+        self.fn, self.args, self.kwargs = fn, args, kwargs
+        self.stop, self.live_data, self.in_child = stop, live_data, in_child
 
-    def __init__(self, queue, cancel_event):
-        self._q = queue
-        self.cancel_event = cancel_event
-        self._last_emit = 0.0
-        self._last_stage = None
-
-    def progress(self, stage: str, fraction: float) -> None:
-        now = time.monotonic()
-        if stage != self._last_stage or fraction >= 1.0 or now - self._last_emit >= 0.05:
-            self._last_emit, self._last_stage = now, stage
-            self._q.put(("progress", str(stage), float(fraction)))
-
-    def data(self, obj) -> None:
-        self._q.put(("data", obj))
-
-    @property
-    def cancelled(self) -> bool:
-        return self.cancel_event.is_set()
-
-    def check(self) -> None:
-        if self.cancel_event.is_set():
-            raise Cancelled()
-
-
-def _child_main(fn, queue, cancel_event) -> None:
-    import os
-
-    try:
-        # The computation yields the CPU to the GUI (and the robot/LiDAR threads) when
-        # cores are scarce; it only runs slower, the operator's controls stay responsive.
-        os.nice(5)
-    except (AttributeError, OSError):
-        pass
-    ctx = _ChildContext(queue, cancel_event)
-    try:
-        result = fn(ctx)
-    except Cancelled:
-        queue.put(("cancelled",))
-    except BaseException as exc:  # everything goes back to the parent as one message
-        queue.put(("error", _one_line(exc), traceback.format_exc()))
-    else:
-        queue.put(("result", result))
-
-
-def run_in_process(fn: Callable, ctx: TaskContext, grace_s: float = 3.0):
-    """Run picklable `fn(ctx)` in a spawned process; relay progress/data; honour cancel."""
-    import multiprocessing as mp
-    import queue as queue_mod
-
-    mpc = mp.get_context("spawn")
-    q = mpc.Queue()
-    cancel = mpc.Event()
-    proc = mpc.Process(target=_child_main, args=(fn, q, cancel), daemon=True, name="echogui-task")
-    proc.start()
-    cancel_sent_at = None
-    try:
-        while True:
-            if ctx.cancelled and cancel_sent_at is None:
-                cancel.set()
-                cancel_sent_at = time.monotonic()
-            if cancel_sent_at is not None and time.monotonic() - cancel_sent_at > grace_s:
-                proc.terminate()  # the computation does not look at the flag: end it
-                raise Cancelled()
-            try:
-                msg = q.get(timeout=0.1)
-            except queue_mod.Empty:
-                if not proc.is_alive():
-                    # a crash (segfault, killed) leaves no message behind
-                    raise RuntimeError(f"the computation process ended unexpectedly (exit code {proc.exitcode})")
-                continue
-            kind = msg[0]
-            if kind == "progress":
-                ctx.progress(msg[1], msg[2])
-            elif kind == "data":
-                ctx.data(msg[1])
-            elif kind == "result":
-                return msg[1]
-            elif kind == "cancelled":
-                raise Cancelled()
-            elif kind == "error":
-                log.error("child task failed:\n%s", msg[2])
-                raise RuntimeError(msg[1])
-    finally:
-        proc.join(timeout=2.0)
-        if proc.is_alive():
-            proc.kill()
-            proc.join(timeout=2.0)
-        q.close()
-        q.join_thread()
+    def __call__(self, ctx: TaskContext):
+        kwargs = dict(self.kwargs)
+        if self.live_data:
+            kwargs[self.live_data] = ctx.data
+        stop = ctx.cancel_event if self.stop is None else self.stop
+        if self.in_child:
+            return run_in_child(partial(self.fn, *self.args, **kwargs), progress=ctx.progress, stop=stop)
+        return self.fn(*self.args, progress=ctx.progress, stop=stop, **kwargs)
 
 
 class _TaskWorker(QObject):
@@ -195,7 +114,7 @@ class _TaskWorker(QObject):
         ctx = TaskContext(self.progress.emit, self._cancel, self.data.emit)
         try:
             result = self._fn(ctx)
-        except Cancelled:
+        except Stopped:
             self.cancelled.emit()
         except Exception as exc:  # reported to the operator as one message; traceback to the log
             self.failed.emit(_one_line(exc), traceback.format_exc())
@@ -205,8 +124,8 @@ class _TaskWorker(QObject):
 
 
 def _one_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
+    # a child's failure already names the exception it raised there
+    return str(exc) if isinstance(exc, ChildFailed) else one_line(exc)
 
 
 class TaskRunner(QObject):
@@ -237,15 +156,10 @@ class TaskRunner(QObject):
     def cancel_event(self) -> threading.Event:
         return self._cancel
 
-    def start(self, fn: Callable[[TaskContext], Any], in_process: bool = False) -> bool:
-        """Run `fn(ctx)` on a QThread; with in_process=True, in a child process (`fn` must then
-        be picklable: a module-level function or a partial of one)."""
+    def start(self, fn: Callable[[TaskContext], Any]) -> bool:
+        """Run `fn(ctx)` on a QThread (a workflow step: `Step(...)`)."""
         if self._thread is not None:
             return False
-        if in_process:
-            from functools import partial
-
-            fn = partial(run_in_process, fn)
         self._cancel = threading.Event()
         thread = QThread()
         thread.setObjectName(f"task-{self.name}")
@@ -324,41 +238,6 @@ class TaskRunner(QObject):
 # ---------------------------------------------------------------------------------------
 
 
-def read_device_status(lidar: Lidar | None, robot: Robot | None) -> dict:
-    """One status snapshot; a device that fails to answer is reported as lost, with why."""
-    out: dict = {"t": time.monotonic(), "lidar": None, "robot": None}
-    if lidar is not None:
-        # Only counters: a request (get_health) would share the serial line with a running
-        # scan on another thread. Health is read once at connect time.
-        d: dict = {"connected": True}
-        try:
-            st = lidar.stats()
-            d.update(scanning=st.scanning, samples_per_s=st.samples_per_s, rpm=st.rpm)
-            if st.error:
-                d.update(connected=False, error=st.error)
-            elif not lidar.is_open:
-                d.update(connected=False, error="port closed")
-        except Exception as exc:
-            d.update(connected=False, error=_one_line(exc))
-        out["lidar"] = d
-    if robot is not None:
-        r: dict = {"connected": True}
-        try:
-            s = robot.state()
-            r.update(connected=s.connected, robot_mode=s.robot_mode_name, safety_mode=s.safety_mode_name,
-                     protective_stop=s.protective_stopped, emergency_stop=s.emergency_stopped,
-                     T_B_C=np.array(s.T_B_C, dtype=float))
-            fault = robot.fault()
-            if fault is not None:
-                r["fault"] = _one_line(fault)
-            if not s.connected:
-                r["error"] = "robot connection lost"
-        except Exception as exc:
-            r.update(connected=False, error=_one_line(exc))
-        out["robot"] = r
-    return out
-
-
 class _MonitorWorker(QObject):
     status = Signal(object)
 
@@ -378,7 +257,7 @@ class _MonitorWorker(QObject):
 
     @Slot()
     def poll(self) -> None:
-        self.status.emit(read_device_status(self._lidar, self._robot))
+        self.status.emit(read_status(self._lidar, self._robot))
 
     @Slot()
     def shutdown(self) -> None:
@@ -408,7 +287,7 @@ class DeviceMonitor(QObject):
         self._thread.start()
 
     @Slot(object)
-    def _on_status(self, status: dict) -> None:
+    def _on_status(self, status: DeviceStatus) -> None:
         self.status.emit(status)
 
     def stop(self, timeout_ms: int = 5000) -> None:

@@ -5,8 +5,8 @@ from __future__ import annotations
 from PySide6.QtCore import Qt, Slot
 from PySide6.QtWidgets import QLabel, QMessageBox, QVBoxLayout, QWidget
 
-from echogui.gui import tasks
 from echogui.gui.workers import TaskRunner
+from echogui.workflow.move import NO_SCAN_TO_RETREAT, retreat_distance, tcp_now
 
 
 class Page(QWidget):
@@ -40,19 +40,14 @@ class Page(QWidget):
     def busy(self) -> bool:
         return any(r.running for r in self._runners)
 
-    def surface_points(self):
-        """The scanned body surface the last approach was checked against (clean, else raw)."""
-        c = self.controller
-        return c.clean_points if c.clean_points is not None else c.raw_points
-
     def start_clear_of_the_body(self, what: str, start) -> None:
         """Call `start(retreat)`: at once with retreat=False when the probe is clear of the
         patient; near the patient (e.g. at the pre-contact pose, where the gate refuses every
         transfer) only after the operator confirms a retreat along the probe axis (the default
         button is Cancel), with retreat=True."""
         c = self.controller
-        T = tasks.tcp_now(c.devices, c.last_tcp)
-        d = tasks.retreat_distance(c.devices, T, c.settings)
+        params = c.settings.acquisition_params()
+        d = retreat_distance(c.devices, tcp_now(c.devices, c.last_tcp), params)
         if d == 0.0:
             start(False)
             return
@@ -60,10 +55,9 @@ class Page(QWidget):
             c.error.emit(f"Cannot start {what}", "The probe is near the patient and backing out along its axis "
                          "does not reach a safe height: move it clear on the pendant, then start again.")
             return
-        if self.surface_points() is None:
-            c.error.emit(f"Cannot start {what}", tasks.NO_SCAN_TO_RETREAT)
+        if c.surface_points() is None:
+            c.error.emit(f"Cannot start {what}", NO_SCAN_TO_RETREAT)
             return
-        params = tasks.acquisition_params(c.settings)
         speed = 1000.0 * params.retreat_speed_m_s
         box = QMessageBox(QMessageBox.Warning, "Retreat first?",
                           "The probe is near the patient (for instance at the pre-contact pose), where the safety "

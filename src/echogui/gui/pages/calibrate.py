@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import datetime as dt
-from functools import partial
 from pathlib import Path
 
 import numpy as np
 from PySide6.QtCore import Slot
 from PySide6.QtWidgets import QCheckBox, QHBoxLayout, QProgressBar, QPushButton
 
-from echogui.core.calibration import CalibrationResult, DiversityReport
-from echogui.gui import tasks
+from echogui.core.calibration import CalibrationResult, DiversityReport, load_calibration
+from echogui.core.planning import DEFAULT_LAYOUT
+from echogui.gui.workers import Step
+from echogui.workflow.calibrate import CalibrationRun, board_points_B, calibrate
 from echogui.gui.pages.base import Page, wrapped_label
 from echogui.gui.plots import CalibrationPlots
 
@@ -113,7 +114,8 @@ class CalibratePage(Page):
         self._show_current()
         if self.viewport is not None:
             # the board and the robot above it, not the whole work cell
-            c = tasks.workcell_layout(self.controller.devices).board_T_B[:3, 3]
+            d = self.controller.devices
+            c = (d.layout if d is not None else DEFAULT_LAYOUT).board_T_B[:3, 3]
             self.viewport.focus_on(np.vstack([c, c + [0.0, 0.0, 0.35]]), radius_m=0.55)
 
     @Slot()
@@ -128,7 +130,7 @@ class CalibratePage(Page):
             if self.pending_board_points is not None:
                 self.viewport.set_points("calibration_lines", self.pending_board_points, point_size=2)
             elif self.controller.calibration_capture is not None:
-                pts = tasks.calibration_board_points(self.controller.calibration_capture, result.T_C_L)
+                pts = board_points_B(self.controller.calibration_capture, result.T_C_L)
                 self.viewport.set_points("calibration_lines", pts, point_size=2)
 
     def show_report(self, result: CalibrationResult, diversity: DiversityReport | None = None) -> None:
@@ -160,7 +162,6 @@ class CalibratePage(Page):
         c = self.controller
         if not c.connected or self.busy:
             return
-        surface = self.surface_points()
         try:
             session = c.ensure_session()
         except Exception as exc:
@@ -172,10 +173,9 @@ class CalibratePage(Page):
         self.report.setText("")
         self.progress.setValue(0)
         self.progress.show()
-        stop = c.new_stop_event()
-        fn = partial(tasks.run_calibration, c.devices, session, c.settings, None if retreat else c.last_tcp, stop,
-                     retreat=retreat, surface_points=surface)
-        self._runner.start(fn)
+        self._runner.start(Step(calibrate, c.devices, session, params=c.settings.acquisition_params(),
+                                T_B_C_now=None if retreat else c.last_tcp, retreat=retreat,
+                                surface_points=c.surface_points(), stop=c.new_stop_event()))
         self._refresh()
 
     @Slot()
@@ -189,7 +189,7 @@ class CalibratePage(Page):
         self.progress_label.setText(stage)
 
     @Slot(object)
-    def _on_finished(self, run) -> None:
+    def _on_finished(self, run: CalibrationRun) -> None:
         self.pending = run.result
         self.pending_board_points = run.board_points_B
         self.controller.set_calibration_capture(run.capture)
@@ -226,7 +226,7 @@ class CalibratePage(Page):
     def reuse_last(self) -> None:
         path = self.controller.settings.last_calibration
         try:
-            result = tasks.load_calibration_file(path)
+            result = load_calibration(path)
         except Exception as exc:
             self.controller.error.emit("Cannot reuse the last calibration", str(exc))
             return
@@ -235,7 +235,7 @@ class CalibratePage(Page):
         self.controller.set_calibration(result, f"reused {path}", save=False)
         # Save a copy into this session (if one is live) so the session is complete on its own.
         if self.controller.session is not None and not self.controller.offline:
-            self.controller._save("calibration", lambda s: s.save_calibration(result))
+            self.controller.save("calibration", lambda s: s.save_calibration(result))
         self.controller.message.emit("Reusing the last calibration")
         self._refresh()
 

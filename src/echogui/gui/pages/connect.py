@@ -7,8 +7,11 @@ from functools import partial
 from PySide6.QtCore import Signal, Slot
 from PySide6.QtWidgets import QFormLayout, QHBoxLayout, QMessageBox, QProgressBar, QPushButton
 
+from echogui.devices.interfaces import Robot
 from echogui.devices.lidar.samples import LidarHealth, LidarInfo
-from echogui.gui import tasks
+from echogui.gui.workers import Step
+from echogui.workflow.connect import DeviceSet, connect
+from echogui.workflow.status import DeviceStatus
 from echogui.gui.pages.base import Page, wrapped_label
 
 
@@ -84,10 +87,9 @@ class ConnectPage(Page):
         self.disconnect_button.setEnabled(connected and not busy)
         d = self.controller.devices
         if d is not None:
-            info = d.info
-            self.lidar_label.setText(f"{info.get('lidar_port', '?')} — {_describe_info(d.lidar_info)}; "
+            self.lidar_label.setText(f"{d.lidar_port} — {_describe_info(d.lidar_info)}; "
                                      f"health {_describe_health(d.lidar_health)}")
-            self.robot_label.setText(f"{info.get('robot_host', '?')} — connected")
+            self.robot_label.setText(f"{d.robot.host} — connected")
             self.state_label.setText("Connected. Continue with Calibrate.")
         elif not busy:
             self.lidar_label.setText("—")
@@ -104,7 +106,8 @@ class ConnectPage(Page):
         self.progress.setValue(0)
         self.progress.show()
         self.state_label.setText("Connecting…")
-        self._connect_runner.start(partial(tasks.connect_devices, self.controller.settings))
+        s = self.controller.settings
+        self._connect_runner.start(Step(connect, s.device_profile(), robot_stale_after_s=s.robot_stale_after_s or None))
         self._refresh()
 
     @Slot()
@@ -114,13 +117,12 @@ class ConnectPage(Page):
             return
         self.controller.set_devices(None)
         self.state_label.setText("Disconnecting…")
-        self._disconnect_runner.start(partial(tasks.disconnect_devices, d))
+        self._disconnect_runner.start(partial(_close, d))
         self._refresh()
 
     @Slot(object)
-    def _on_status(self, snap: dict) -> None:
-        robot = snap.get("robot") or {}
-        stopped = bool(robot.get("protective_stop"))
+    def _on_status(self, snap: DeviceStatus) -> None:
+        stopped = snap.robot is not None and snap.robot.protective_stop
         self.recover_button.setVisible(stopped)
         self.recover_button.setEnabled(stopped and not self._recover_runner.running)
 
@@ -194,8 +196,12 @@ class ConnectPage(Page):
         self._refresh()
 
 
-def _recover(robot, ctx) -> None:
+def _recover(robot: Robot, ctx) -> None:
     robot.recover_protective_stop()
+
+
+def _close(devices: DeviceSet, ctx) -> None:
+    devices.close()
 
 
 def _describe_info(info: LidarInfo) -> str:

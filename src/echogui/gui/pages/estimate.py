@@ -18,8 +18,9 @@ from PySide6.QtWidgets import (
     QPushButton,
 )
 
-from echogui.gui import tasks
 from echogui.gui.pages.base import Page, wrapped_label
+from echogui.gui.workers import Step
+from echogui.workflow.estimate import estimate_params, run_estimate
 
 AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
 LAYERS = (("raw", "raw cloud"), ("preprocessed", "preprocessed"), ("aligned_template", "aligned template"),
@@ -92,10 +93,8 @@ class EstimatePage(Page):
         self._refresh()
 
     def params_dict(self) -> dict:
-        return {"template": self.template.currentText(), "head_axis": self.head_axis.currentText(),
-                "anterior_axis": self.anterior_axis.currentText(),
-                "standoff_m": self.controller.settings.standoff_mm / 1000.0,
-                "exclude_subject": tasks.simulated_subject(self.controller.settings)}
+        return self.controller.settings.exam_options(self.template.currentText(), self.head_axis.currentText(),
+                                                     self.anterior_axis.currentText()).estimate_choices()
 
     @Slot()
     def _refresh(self, *_):
@@ -116,7 +115,7 @@ class EstimatePage(Page):
         if pts is None or self.busy:
             return
         try:
-            params = tasks.estimate_params(**self.params_dict())
+            params = estimate_params(**self.params_dict())
         except Exception as exc:
             self.controller.error.emit("Cannot start the estimate", str(exc))
             return
@@ -124,7 +123,7 @@ class EstimatePage(Page):
         self._clear_stages()
         self.progress.setValue(0)
         self.stage_label.setText("Starting…")
-        self._runner.start(partial(tasks.run_estimate, pts, params), in_process=True)
+        self._runner.start(Step(run_estimate, pts, params, in_child=True))
         self._refresh()
 
     def _clear_stages(self) -> None:

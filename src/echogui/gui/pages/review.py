@@ -2,16 +2,16 @@
 
 from __future__ import annotations
 
-from functools import partial
 
 import numpy as np
 from PySide6.QtCore import Signal, Slot
 from PySide6.QtWidgets import QHBoxLayout, QMessageBox, QProgressBar, QPushButton
 from scipy.spatial.transform import Rotation
 
-from echogui.gui import tasks
 from echogui.gui.pages.base import Page, wrapped_label
 from echogui.gui.pages.estimate import method_text
+from echogui.gui.workers import Step
+from echogui.workflow.move import move_to_pose, precontact_pose
 
 
 def pose_text(pose: dict, T_pre: np.ndarray | None) -> str:
@@ -93,7 +93,7 @@ class ReviewPage(Page):
         pose = self.controller.pose
         if pose is None:
             return None
-        return tasks.precontact_from_pose(pose, self.controller.settings.standoff_mm / 1000.0)
+        return precontact_pose(pose, self.controller.settings.standoff_mm / 1000.0)
 
     @Slot()
     def _refresh(self, *_):
@@ -159,10 +159,9 @@ class ReviewPage(Page):
         self.progress.setValue(0)
         self.progress.show()
         self.state_label.setText("Moving to the pre-contact pose…")
-        stop = c.new_stop_event()
-        surface = c.clean_points if c.clean_points is not None else c.raw_points
-        self._runner.start(partial(tasks.move_to, c.devices, T, c.settings.move_speed_mm_s / 1000.0, stop,
-                                   surface_points=surface, settings=c.settings))
+        self._runner.start(Step(move_to_pose, c.devices, T, speed_m_s=c.settings.move_speed_mm_s / 1000.0,
+                                surface_points=c.surface_points(), params=c.settings.acquisition_params(),
+                                stop=c.new_stop_event()))
         self._refresh()
 
     @Slot(str, float)

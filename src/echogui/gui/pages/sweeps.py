@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-from functools import partial
-
 import numpy as np
 from PySide6.QtCore import Slot
 from PySide6.QtWidgets import QHBoxLayout, QProgressBar, QPushButton
 
-from echogui.gui import tasks
+from echogui.gui.workers import Step
+from echogui.workflow.sweeps import PlannedSweeps, SweepRun, plan_sweeps, run_sweeps
 from echogui.gui.pages.base import Page, ThrottledText, wrapped_label
 
 class SweepsPage(Page):
@@ -79,7 +78,7 @@ class SweepsPage(Page):
         can = c.connected and c.calibration is not None
         busy = self.busy
         self.plan_button.setEnabled(can and not busy)
-        approved = self.plan is not None and all(ok for ok, _ in self.plan.verdicts)
+        approved = self.plan is not None and self.plan.all_approved
         self.start_button.setEnabled(can and approved and not busy)
         self.abort_button.setEnabled(self._sweep_runner.running)
         if c.raw_cloud is not None and not busy:
@@ -97,11 +96,13 @@ class SweepsPage(Page):
             return
         self.plan = None  # the robot or the calibration may have changed since the last plan
         self.verdict.setText("Planning…")
-        self._plan_runner.start(partial(tasks.plan_sweeps, c.devices, np.asarray(c.calibration.T_C_L), c.settings))
+        o, T_C_L = c.settings.exam_options(), np.asarray(c.calibration.T_C_L)
+        self._plan_runner.start(lambda _ctx: plan_sweeps(c.devices, T_C_L, clearance_m=o.clearance_m,
+                                                         speed_m_s=o.sweep_speed_m_s, params=o.acquisition))
         self._refresh()
 
     @Slot(object)
-    def _on_planned(self, plan) -> None:
+    def _on_planned(self, plan: PlannedSweeps) -> None:
         self.plan = plan
         lines = []
         for i, (path, (ok, reasons)) in enumerate(zip(plan.paths, plan.verdicts)):
@@ -135,7 +136,6 @@ class SweepsPage(Page):
         c = self.controller
         if self.busy or self.plan is None:
             return
-        surface = self.surface_points()
         try:
             session = c.ensure_session()
         except Exception as exc:
@@ -146,10 +146,10 @@ class SweepsPage(Page):
             self.viewport.clear_live_points()
         self.progress.setValue(0)
         self.progress.show()
-        stop = c.new_stop_event()
-        fn = partial(tasks.run_sweeps, c.devices, session, self.plan.paths, np.asarray(c.calibration.T_C_L), stop,
-                     settings=c.settings, retreat=retreat, surface_points=surface)
-        self._sweep_runner.start(fn)
+        self._sweep_runner.start(Step(run_sweeps, c.devices, session, self.plan.paths,
+                                      np.asarray(c.calibration.T_C_L), params=c.settings.acquisition_params(),
+                                      retreat=retreat, surface_points=c.surface_points(),
+                                      stop=c.new_stop_event(), live_data="on_points"))
         self._refresh()
 
     @Slot()
@@ -179,7 +179,7 @@ class SweepsPage(Page):
         self._points_text.stop()
 
     @Slot(object)
-    def _on_finished(self, run) -> None:
+    def _on_finished(self, run: SweepRun) -> None:
         self._points_text.stop()
         c = self.controller
         c.set_sweeps(run.sweeps, run.complete)

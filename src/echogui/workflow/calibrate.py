@@ -1,0 +1,69 @@
+"""Calibrate: plan the poses over the board, order the tour, check their diversity, capture at
+each (every move gated), and solve for T_C_L."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from echogui.core import geometry, planning
+from echogui.core.calibration import (CalibrationParams, CalibrationResult, DiversityReport, calibrate as solve,
+                                      check_pose_diversity)
+from echogui.core.session import Session
+from echogui.devices.acquisition import AcquisitionParams, calibrate_capture
+from echogui.workflow.connect import DeviceSet
+from echogui.workflow.control import Progress, StopToken, no_progress
+from echogui.workflow.move import clear_of_the_body
+
+
+@dataclass
+class CalibrationRun:
+    result: CalibrationResult
+    capture: dict  # the contract calibration capture (saved to the session pose by pose)
+    diversity: DiversityReport  # of the planned pose set
+    board_points_B: np.ndarray  # the LiDAR lines on the board, mapped with the result
+
+
+def plan_poses(board_T_B: np.ndarray, T_B_C_now: np.ndarray | None, n_poses: int = 20) -> np.ndarray:
+    """The D-optimal pose set over the board, in tour order from where the robot is (order only:
+    the set is unchanged; the acquisition then plans the tour whole, choosing the arm's
+    configuration so that no wrist re-winds)."""
+    poses = np.asarray(planning.calibration_poses(board_T_B, n=n_poses, seed=0))
+    return poses[planning.calibration_tour(poses, T_B_C_now)]
+
+
+def calibrate(devices: DeviceSet, session: Session, *, params: AcquisitionParams = AcquisitionParams(),
+              n_poses: int = 20, T_B_C_now: np.ndarray | None = None, retreat: bool = False,
+              surface_points: np.ndarray | None = None, progress: Progress = no_progress,
+              stop: StopToken | None = None) -> CalibrationRun:
+    """The whole calibration. Near the patient it first retreats along the probe axis, if
+    `retreat` (the operator confirmed it; `surface_points` is what the retreat is checked
+    against). The capture is saved to `session` as it happens; the result is not (the operator
+    accepts it first)."""
+    if clear_of_the_body(devices, surface_points, params=params, allow_retreat=retreat, progress=progress,
+                         stop=stop) > 0 or T_B_C_now is None:
+        T_B_C_now = np.asarray(devices.robot.state().T_B_C, float)  # the tour starts where the robot is
+    progress("planning the poses", 0.0)
+    # the simulated world says where it put the board; on hardware the work cell's layout does
+    poses = plan_poses(devices.world.board_T_B, T_B_C_now, n_poses)
+    diversity = check_pose_diversity(poses)
+    capture = calibrate_capture(devices.robot, devices.lidar, devices.envelope, poses, session, progress, stop,
+                                params=params)
+    progress("solving", 1.0)
+    result = solve(capture, CalibrationParams())
+    return CalibrationRun(result, capture, diversity, board_points_B(capture, result.T_C_L))
+
+
+def board_points_B(capture: dict, T_C_L: np.ndarray, max_points: int = 6000) -> np.ndarray:
+    """Each pose's in-sector returns mapped into {B}: the lines the LiDAR drew on the board."""
+    angle = np.asarray(capture["angle_deg"], float)
+    rng = np.asarray(capture["range_m"], float)
+    idx = np.asarray(capture["pose_index"], int)
+    keep = geometry.valid_return_mask(rng) & geometry.sector_mask(angle)
+    p_L = geometry.polar_to_lidar_points(angle[keep], rng[keep])
+    T = np.asarray(capture["tcp_poses"], float)[idx[keep]] @ np.asarray(T_C_L, float)
+    p_B = np.einsum("nij,nj->ni", T[:, :3, :3], p_L) + T[:, :3, 3]
+    if len(p_B) > max_points:
+        p_B = p_B[np.linspace(0, len(p_B) - 1, max_points).astype(int)]
+    return p_B
