@@ -28,7 +28,8 @@ from echogui.core import planning
 from echogui.core.calibration import CalibrationParams, calibrate
 from echogui.core.reconstruction import ReconstructionParams, reconstruct
 from echogui.core.session import Session
-from echogui.devices.acquisition import AcquisitionParams, calibrate_capture, sweep_capture
+from echogui.devices.acquisition import AcquisitionParams
+from echogui.devices.capture import calibrate_capture, sweep_capture
 from echogui.devices.lidar.c1 import RPLidarC1
 from echogui.devices.profile import DeviceProfile, start_world
 from echogui.devices.robot.ur import URRobot

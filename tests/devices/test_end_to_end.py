@@ -16,7 +16,7 @@ from echogui.core import planning
 from echogui.core.calibration import CalibrationParams, calibrate
 from echogui.core.reconstruction import ReconstructionParams, reconstruct
 from echogui.core.session import Session
-from echogui.devices.acquisition import calibrate_capture, sweep_capture
+from echogui.devices.capture import calibrate_capture, sweep_capture
 from echogui.devices.sim.mount import TRUE_T_C_L
 from echogui.devices.sim.scene import build_scene
 

@@ -9,7 +9,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("capture", metavar="CAPTURE.npz", help="calibration capture (contract layout)")
     parser.add_argument("-o", "--output", required=True, metavar="CALIBRATION.json",
                         help="where to write the calibration")
-    parser.add_argument("--sector-deg", nargs=2, type=float, default=(135.0, 225.0), metavar=("LO", "HI"),
+    from echogui.core.geometry import SECTOR_DEG
+
+    parser.add_argument("--sector-deg", nargs=2, type=float, default=SECTOR_DEG, metavar=("LO", "HI"),
                         help="LiDAR angles kept for the board, degrees (default 135 225)")
     parser.add_argument("--seed", type=int, default=0, help="RANSAC seed (default 0)")
     parser.add_argument("--refine", choices=("range", "plane"), default="range",

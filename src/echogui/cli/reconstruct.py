@@ -9,7 +9,9 @@ def add_arguments(p):
     p.add_argument("sweeps", metavar="SWEEPS.npz")
     p.add_argument("--calibration", required=True, metavar="CALIBRATION.json")
     p.add_argument("-o", "--output", required=True, metavar="RAW.ply")
-    p.add_argument("--sector-deg", nargs=2, type=float, default=(135.0, 225.0), metavar=("LO", "HI"))
+    from echogui.core.geometry import SECTOR_DEG
+
+    p.add_argument("--sector-deg", nargs=2, type=float, default=SECTOR_DEG, metavar=("LO", "HI"))
     p.add_argument("--latency-s", type=float, default=0.0,
                    help="LiDAR timestamp latency to subtract before the pose lookup")
 

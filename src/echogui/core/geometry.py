@@ -18,6 +18,11 @@ AXES = {
 }
 
 
+# The LiDAR angles used for calibration and sweeps (the contract's default sector): centred on
+# theta = 180 deg, i.e. -x_L, which the mount points along the probe (devices/sim/mount.py).
+SECTOR_DEG = (135.0, 225.0)
+
+
 def parse_axis(name: str) -> np.ndarray:
     """'+y' -> (0, 1, 0). Raises ValueError naming the accepted values."""
     try:
@@ -84,7 +89,7 @@ def polar_to_lidar_points(angle_deg: np.ndarray, range_m: np.ndarray) -> np.ndar
     return np.stack([r * np.cos(a), r * np.sin(a), np.zeros_like(r)], axis=-1)
 
 
-def sector_mask(angle_deg: np.ndarray, lo_deg: float = 135.0, hi_deg: float = 225.0) -> np.ndarray:
+def sector_mask(angle_deg: np.ndarray, lo_deg: float = SECTOR_DEG[0], hi_deg: float = SECTOR_DEG[1]) -> np.ndarray:
     """True for angles inside [lo, hi] (degrees, taken modulo 360, so a sector may wrap past 0)."""
     a = np.mod(np.asarray(angle_deg, dtype=float), 360.0)
     lo = lo_deg % 360.0

@@ -42,7 +42,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from echogui.core.geometry import invert_T, make_T, parse_axis
+from echogui.core import kinematics as kin
+from echogui.core.geometry import SECTOR_DEG, invert_T, make_T, parse_axis
 
 # ---------------------------------------------------------------------------------------
 # mount and tool as designed
@@ -54,11 +55,8 @@ NOMINAL_R_C_L = np.array([[0.0, -1.0, 0.0],
 NOMINAL_t_C_L = np.array([0.0, 0.075, -0.120])
 NOMINAL_T_C_L = make_T(NOMINAL_R_C_L, NOMINAL_t_C_L)
 
-# Probe holder + Clarius C3: the tip sits 0.20 m along the flange z axis (the same default as
-# devices.robot.kinematics, which core cannot import).
-NOMINAL_T_F_C = make_T(np.eye(3), [0.0, 0.0, 0.20])
-
-SECTOR_DEG = (135.0, 225.0)
+# Probe holder + Clarius C3: the tip sits 0.20 m along the flange z axis.
+NOMINAL_T_F_C = kin.tcp_transform(kin.DEFAULT_TCP_OFFSET_M)
 
 # The sweep speed: the one default that the app's settings (gui.settings) and the planner
 # share. 50 mm/s because the C1 turns at 10 Hz, so successive scan lines lie 5 mm apart along
@@ -368,31 +366,19 @@ def predicted_uncertainty(tcp_poses, board_T_B, T_C_L=NOMINAL_T_C_L, board_size_
     return {"sigma_translation_m": sig_t, "sigma_rotation_deg": sig_rot_deg, "condition": cond, "ok": ok}
 
 
-# UR's home posture, the seed the robot driver and safety gate pick IK branches with.
-_HOME_Q = np.array([-np.pi / 2, -np.pi / 2, np.pi / 2, -np.pi / 2, -np.pi / 2, 0.0])
-
-
 def _reachable(T_B_C, T_F_C, min_wrist_deg: float = 20.0, min_elbow_deg: float = 15.0,
                min_radius_m: float = 0.15) -> bool:
     """The UR5e reaches T_B_C on the branch nearest its home posture, away from the wrist
     (q5 near 0 or pi), elbow (q3 near 0) and shoulder (wrist centre over the base axis)
     singularities: near those, short straight moves need joint speeds the safety gate
     refuses."""
-    T_B_F = np.ascontiguousarray(T_B_C @ invert_T(T_F_C))
-    try:
-        from ur_analytic_ik import ur5e
-    except ImportError:  # reach then only by distance
-        return bool(np.linalg.norm(T_B_F[:3, 3] - [0, 0, 0.1625]) < 0.80)
-    sols = ur5e.inverse_kinematics(T_B_F)
-    if not sols:
+    T_B_F = T_B_C @ invert_T(T_F_C)
+    q = kin.ik_nearest_home(T_B_F)
+    if q is None:
         return False
-    Q = np.array(sols)
-    d = np.angle(np.exp(1j * (Q - _HOME_Q)))  # joint differences wrapped to (-pi, pi]
-    q = Q[int(np.argmin(np.abs(d).sum(axis=1)))]
-    wrist_centre = T_B_F[:3, 3] - 0.0996 * T_B_F[:3, 2]  # d6 back along the flange z
     return bool(abs(np.sin(q[4])) > np.sin(np.radians(min_wrist_deg))
                 and abs(np.sin(q[2])) > np.sin(np.radians(min_elbow_deg))
-                and np.hypot(wrist_centre[0], wrist_centre[1]) > min_radius_m)
+                and np.hypot(*kin.wrist_centre(T_B_F)[:2]) > min_radius_m)
 
 
 def calibration_poses(board_T_B: np.ndarray = DEFAULT_LAYOUT.board_T_B, n: int = 20,

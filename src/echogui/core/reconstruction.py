@@ -8,6 +8,7 @@ with no return, outside the sector, or outside the robot stream's time span are 
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -15,11 +16,12 @@ import numpy as np
 
 from echogui.core import geometry
 from echogui.core.errors import InputError
+from echogui.core.sweep_capture import SweepCapture
 
 
 @dataclass(frozen=True)
 class ReconstructionParams:
-    sector_deg: tuple[float, float] = (135.0, 225.0)
+    sector_deg: tuple[float, float] = geometry.SECTOR_DEG
     min_range_m: float = 0.05
     max_range_m: float = 12.0
     # LiDAR timestamps are taken on arrival at the host; a sample was measured this long
@@ -42,12 +44,13 @@ class RawCloud:
         return len(self.points)
 
 
-def reconstruct(sweeps: dict, T_C_L: np.ndarray, params: ReconstructionParams = ReconstructionParams()) -> RawCloud:
-    """Map every valid in-sector return of a sweep capture into {B}."""
-    angle = np.asarray(sweeps["angle_deg"], dtype=float)
-    rng = np.asarray(sweeps["range_m"], dtype=float)
-    t = np.asarray(sweeps["lidar_t"], dtype=float) - params.latency_s
-    sweep = np.asarray(sweeps["sweep_index"])
+def reconstruct(sweeps: SweepCapture | Mapping[str, np.ndarray], T_C_L: np.ndarray,
+                params: ReconstructionParams = ReconstructionParams()) -> RawCloud:
+    """Map every valid in-sector return of a sweep capture (or a mapping of its keys, such as a
+    loaded SWEEPS.npz) into {B}."""
+    sweeps = SweepCapture.from_arrays(sweeps)
+    angle, rng, sweep = sweeps.angle_deg, sweeps.range_m, sweeps.sweep_index
+    t = sweeps.lidar_t - params.latency_s
     n_total = angle.size
 
     has_return = geometry.valid_return_mask(rng, params.min_range_m, params.max_range_m)
@@ -55,7 +58,7 @@ def reconstruct(sweeps: dict, T_C_L: np.ndarray, params: ReconstructionParams = 
     keep = has_return & in_sector
     idx = np.flatnonzero(keep)
 
-    T_B_C, in_time = geometry.interpolate_poses(t[idx], sweeps["robot_t"], sweeps["robot_tcp_poses"])
+    T_B_C, in_time = geometry.interpolate_poses(t[idx], sweeps.robot_t, sweeps.robot_tcp_poses)
     idx = idx[in_time]
     T_B_C = T_B_C[in_time]
 

@@ -30,6 +30,7 @@ import numpy as np
 
 from echogui.core import io
 from echogui.core.errors import InputError
+from echogui.core.sweep_capture import SweepCapture
 
 FORMAT = "echogui-session"
 VERSION = 1
@@ -159,8 +160,8 @@ class Session:
     def load_calibration_capture(self) -> dict:
         return io.load_calibration_capture(self.file("calibration_capture"))
 
-    def load_sweeps(self) -> dict:
-        return io.load_sweep_capture(self.file("sweeps"))
+    def load_sweeps(self) -> SweepCapture:
+        return SweepCapture.from_arrays(io.load_sweep_capture(self.file("sweeps")))
 
     def load_calibration(self):
         from echogui.core.calibration import load_calibration
@@ -186,7 +187,7 @@ class Session:
     def save_calibration_capture(self, arrays: dict) -> Path:
         return self._save_npz("calibration_capture", arrays)
 
-    def save_sweep_capture(self, arrays: dict, complete: bool = True) -> Path:
+    def save_sweep_capture(self, arrays: SweepCapture | dict, complete: bool = True) -> Path:
         """Called repeatedly while sweeping (incremental saves) and once at the end; an
         aborted sweep stays on disk marked `complete: false`."""
         return self._save_npz("sweeps", arrays, complete=bool(complete))

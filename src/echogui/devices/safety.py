@@ -26,8 +26,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.ndimage import maximum_filter
 
-from echogui.devices.robot import kinematics as kin
-from echogui.devices.robot.trajectory import JointPath, LinearPath
+from echogui.core import kinematics as kin
+from echogui.core.trajectory import JointPath, LinearPath
 
 
 class SafetyViolation(Exception):
@@ -284,7 +284,7 @@ class SafetyEnvelope:
         reasons += [r for r in path_reasons if r.replace("path", "target", 1) not in reasons]
         if reasons:
             raise SafetyViolation(reasons)
-        q0 = np.asarray(q_from, dtype=float) if q_from is not None else kin.ik_closest(T_from, kin._HOME_SEED, self._T_ft)
+        q0 = np.asarray(q_from, dtype=float) if q_from is not None else kin.ik_closest(T_from, kin.HOME_Q, self._T_ft)
         if q0 is None:
             raise SafetyViolation(["start pose is out of the robot's reach"])
         # Continuity: each step's joint change, at the commanded speed, must stay below the

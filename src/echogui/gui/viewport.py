@@ -44,6 +44,8 @@ from pyvista.plotting.render_window_interactor import RenderWindowInteractor
 from PySide6.QtCore import QThread, QTimer, Signal, Slot
 from PySide6.QtWidgets import QVBoxLayout, QWidget
 
+from echogui.core.geometry import SECTOR_DEG
+
 log = logging.getLogger(__name__)
 
 COLOURS = {
@@ -696,7 +698,7 @@ class Viewport(QWidget):
                   pickable=False)
 
     def show_tcp(self, T_B_C: np.ndarray, T_C_L: np.ndarray | None = None,
-                 sector_deg: tuple[float, float] = (135.0, 225.0), range_m: float = 0.5) -> None:
+                 sector_deg: tuple[float, float] = SECTOR_DEG, range_m: float = 0.5) -> None:
         """TCP axes and, when the extrinsics are known, the LiDAR's scan sector as a fan.
 
         Called at the status rate (5 Hz) for as long as the devices are connected: the actors

@@ -11,7 +11,8 @@ from echogui.core import geometry, planning
 from echogui.core.calibration import (CalibrationParams, CalibrationResult, DiversityReport, calibrate as solve,
                                       check_pose_diversity)
 from echogui.core.session import Session
-from echogui.devices.acquisition import AcquisitionParams, calibrate_capture
+from echogui.devices.acquisition import AcquisitionParams
+from echogui.devices.capture import calibrate_capture
 from echogui.workflow.connect import DeviceSet
 from echogui.workflow.control import Progress, StopToken, no_progress
 from echogui.workflow.move import clear_of_the_body

@@ -20,6 +20,7 @@ from echogui.core.errors import InputError
 from echogui.core.estimate import EstimateResult
 from echogui.core.reconstruction import RawCloud
 from echogui.core.session import Session
+from echogui.core.sweep_capture import SweepCapture
 
 log = logging.getLogger(__name__)
 
@@ -62,7 +63,7 @@ class Examination:
         self.calibration: CalibrationResult | None = None
         self.calibration_source = ""  # "this session" / where a reused calibration came from
         self.calibration_capture: dict | None = None
-        self.sweeps: dict | None = None
+        self.sweeps: SweepCapture | None = None
         self.sweeps_complete = False
         self.raw_cloud: RawCloud | None = None
         self.clean_points: np.ndarray | None = None
@@ -159,7 +160,7 @@ class Examination:
         self.calibration_capture = capture
         self._changed()
 
-    def set_sweeps(self, sweeps: dict | None, complete: bool) -> None:
+    def set_sweeps(self, sweeps: SweepCapture | None, complete: bool) -> None:
         self.sweeps = sweeps
         self.sweeps_complete = bool(complete)
         self._changed()

@@ -7,8 +7,8 @@ import dataclasses
 
 import numpy as np
 
-from echogui.devices import acquisition
-from echogui.devices.acquisition import AcquisitionParams, PlanRefused
+from echogui.devices import motion
+from echogui.devices.acquisition import AcquisitionAborted, AcquisitionParams, PlanRefused
 from echogui.devices.safety import SafetyEnvelope
 from echogui.workflow.connect import DeviceSet
 from echogui.workflow.control import Progress, StopToken, no_progress
@@ -48,7 +48,7 @@ def retreat_distance(devices: DeviceSet | None, T_B_C: np.ndarray | None,
     axis gets it clear."""
     if devices is None or T_B_C is None:
         return 0.0
-    target = acquisition.retreat_target(devices.envelope, np.asarray(T_B_C, float), params)
+    target = motion.retreat_target(devices.envelope, np.asarray(T_B_C, float), params)
     return None if target is None else target[1]
 
 
@@ -59,7 +59,7 @@ def clear_of_the_body(devices: DeviceSet, surface_points: np.ndarray | None, *,
     pre-contact pose) that takes a retreat along the probe axis, approved against the scanned
     surface; only with `allow_retreat` (the operator confirmed it), else a clear refusal
     (PlanRefused). Returns the distance retreated (m)."""
-    target = acquisition.retreat_target(devices.envelope, devices.robot.state().T_B_C, params)
+    target = motion.retreat_target(devices.envelope, devices.robot.state().T_B_C, params)
     if target is not None and target[1] == 0.0:
         return 0.0
     if not allow_retreat:
@@ -67,7 +67,7 @@ def clear_of_the_body(devices: DeviceSet, surface_points: np.ndarray | None, *,
     if surface_points is None or len(surface_points) == 0:
         raise PlanRefused(NO_SCAN_TO_RETREAT)
     near = approach_envelope(devices.envelope, surface_points)
-    return acquisition.retreat(devices.robot, near, devices.envelope, progress=progress, stop=stop, params=params)
+    return motion.retreat(devices.robot, near, devices.envelope, progress=progress, stop=stop, params=params)
 
 
 def precontact_pose(pose: dict, standoff_m: float) -> np.ndarray:
@@ -92,9 +92,9 @@ def move_to_pose(devices: DeviceSet, T_target: np.ndarray, *, speed_m_s: float,
     params = dataclasses.replace(params, move_speed_m_s=float(speed_m_s))
     progress("moving", 0.0)
     try:
-        acquisition.move_to_pose(devices.robot, envelope, np.asarray(T_target, float),
+        motion.move_to_pose(devices.robot, envelope, np.asarray(T_target, float),
                                  progress=lambda _stage, f: progress("moving", f), stop=stop, params=params)
-    except acquisition.AcquisitionAborted:
+    except AcquisitionAborted:
         return False
     progress("arrived", 1.0)
     return not (stop is not None and stop.is_set())

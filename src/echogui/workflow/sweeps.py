@@ -13,7 +13,9 @@ import numpy as np
 from echogui.core import planning
 from echogui.core.reconstruction import RawCloud, ReconstructionParams, reconstruct
 from echogui.core.session import Session
-from echogui.devices.acquisition import AcquisitionError, AcquisitionParams, sweep_capture
+from echogui.core.sweep_capture import SweepCapture
+from echogui.devices.acquisition import AcquisitionError, AcquisitionParams
+from echogui.devices.capture import sweep_capture
 from echogui.devices.interfaces import Robot
 from echogui.devices.lidar.samples import SampleBlock
 from echogui.devices.safety import ApprovedMotion, SafetyViolation
@@ -39,7 +41,7 @@ class PlannedSweeps:
 class SweepRun:
     cloud: RawCloud
     complete: bool  # False: stopped early, the partial capture was kept
-    sweeps: dict  # the sweep capture as saved in the session
+    sweeps: SweepCapture  # as saved in the session
     message: str = ""  # why it stopped early
 
 
@@ -72,9 +74,9 @@ def live_points(block: SampleBlock, robot: Robot, T_C_L: np.ndarray) -> np.ndarr
     if len(t_s) < 2:
         t_s = np.array([t.min() - 1.0, t.max() + 1.0])
         T_s = np.repeat(np.asarray(robot.state().T_B_C, float)[None], 2, axis=0)
-    capture = {"robot_t": np.asarray(t_s, float), "robot_tcp_poses": np.asarray(T_s, float), "lidar_t": t,
-               "angle_deg": block.angle_deg, "range_m": block.range_m, "quality": block.quality,
-               "sweep_index": np.zeros(len(t), np.int8)}
+    capture = SweepCapture(robot_t=np.asarray(t_s, float), robot_tcp_poses=np.asarray(T_s, float), lidar_t=t,
+                           angle_deg=block.angle_deg, range_m=block.range_m, quality=block.quality,
+                           sweep_index=np.zeros(len(t), np.int8))
     return reconstruct(capture, np.asarray(T_C_L, float)).points
 
 

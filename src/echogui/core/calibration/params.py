@@ -7,12 +7,13 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from echogui.core.errors import InputError
+from echogui.core.geometry import SECTOR_DEG
 
 
 @dataclass(frozen=True)
 class CalibrationParams:
     # --- which returns are used (the paper keeps theta in [135, 225] deg)
-    sector_deg: tuple[float, float] = (135.0, 225.0)
+    sector_deg: tuple[float, float] = SECTOR_DEG
     min_range_m: float = 0.05  # the C1's rated minimum
     max_range_m: float = 12.0
     # --- per-pose board line

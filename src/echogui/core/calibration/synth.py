@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from echogui.core.geometry import invert_T, make_T
+from echogui.core.geometry import SECTOR_DEG, invert_T, make_T
 
 STEP_DEG = 0.72  # the C1's angular resolution at 10 Hz
 
@@ -105,7 +105,7 @@ def _sector_dirs_L(sector_deg, n=91) -> np.ndarray:
     return np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], axis=1)
 
 
-def board_fraction(T_B_L: np.ndarray, board: Board, sector_deg=(135.0, 225.0)) -> float:
+def board_fraction(T_B_L: np.ndarray, board: Board, sector_deg=SECTOR_DEG) -> float:
     """Fraction of the sector's rays that hit the board (noise-free)."""
     d = _sector_dirs_L(sector_deg) @ T_B_L[:3, :3].T
     _, surface = cast(np.broadcast_to(T_B_L[:3, 3], d.shape), d, board)
@@ -135,7 +135,7 @@ def tilt_design(n: int, tilt_deg: float, rng: np.random.Generator, design: str =
 
 def plan_lidar_poses(board: Board, n: int = 20, seed: int = 0, tilt_deg: float = 30.0,
                      height_m: tuple[float, float] = (0.25, 0.5), min_board_fraction: float = 0.65,
-                     sector_deg=(135.0, 225.0), design: str = "ring") -> np.ndarray:
+                     sector_deg=SECTOR_DEG, design: str = "ring") -> np.ndarray:
     """`n` LiDAR poses T_B_L over the board, diverse by construction.
 
     Tilts about the two axes perpendicular to the sector centre come from a scrambled 2D

@@ -26,6 +26,7 @@ from scipy.spatial.transform import Rotation
 from echogui.core import planning
 from echogui.core.geometry import make_T, transform_points
 from echogui.core.io import save_npz_atomic, write_cloud_ply, write_json_atomic
+from echogui.core.sweep_capture import SweepCapture
 from echogui.devices.sim import mount
 from echogui.devices.sim.motion import plan_trajectory
 from echogui.devices.sim.scene import build_scene, patient_placement, standin_phantom
@@ -146,8 +147,8 @@ def simulate_calibration(opts: SimOptions = SimOptions()) -> tuple[dict, dict]:
     return arrays, truth
 
 
-def simulate_sweeps(opts: SimOptions = SimOptions()) -> tuple[dict, dict]:
-    """-> (contract sweep capture arrays, truth dict). The truth dict carries the noise-free
+def simulate_sweeps(opts: SimOptions = SimOptions()) -> tuple[SweepCapture, dict]:
+    """-> (sweep capture, truth dict). The truth dict carries the noise-free
     front-surface points under the key `surface_points_B` (not written to JSON)."""
     ph = _phantom(opts)
     T_B_P = patient_placement(opts.layout, opts.patient_shift_m, opts.patient_yaw_deg)
@@ -183,10 +184,10 @@ def simulate_sweeps(opts: SimOptions = SimOptions()) -> tuple[dict, dict]:
     w0 = traj.segment(0)[0]
     w1 = traj.segment(len(paths) - 1)[1]
     rt, rT = traj.window(w0 - 0.05, w1 + 0.05 + max(opts.lidar_latency_s, 0.0))
-    arrays = {"robot_t": rt.copy(), "robot_tcp_poses": _reported(rT, opts, rng),
-              "lidar_t": np.concatenate(ts), "angle_deg": np.concatenate(ang),
-              "range_m": np.concatenate(rr), "quality": np.concatenate(qq).astype(np.uint8),
-              "sweep_index": np.concatenate(si)}
+    arrays = SweepCapture(robot_t=rt.copy(), robot_tcp_poses=_reported(rT, opts, rng),
+                          lidar_t=np.concatenate(ts), angle_deg=np.concatenate(ang),
+                          range_m=np.concatenate(rr), quality=np.concatenate(qq).astype(np.uint8),
+                          sweep_index=np.concatenate(si))
     truth = _truth_common(opts, "sweeps", ph, T_B_P, board)
     truth["sweep_paths"] = [{"T_start": p.T_start, "T_end": p.T_end, "speed_m_s": p.speed_m_s,
                              "tilt_deg": p.tilt_deg, "lateral_offset_m": p.lateral_offset_m} for p in paths]

@@ -1,11 +1,10 @@
-"""Acquisition through the real protocols: plans checked before anything moves, every
-motion through the safety gate, STOP, sweeps recorded only while sweeping and saved as they
-go, and the device faults (LiDAR unplugged, garbage on the serial line, protective stop,
-robot lost) each ending in one clear message with what was captured kept on disk."""
+"""Captures through the real protocols: the calibration tour saved pose by pose, sweeps recorded
+only while sweeping and saved as they go, each from the end reached sooner, and the device
+faults (LiDAR unplugged, garbage on the serial line, protective stop, robot lost) each ending
+in one clear message with what was captured kept on disk."""
 
 from __future__ import annotations
 
-import json
 import threading
 import time
 
@@ -13,19 +12,21 @@ import numpy as np
 import pytest
 from echogui.core import planning
 from echogui.core.errors import DegenerateCalibrationError
-from echogui.core.geometry import make_T
 from echogui.core.reconstruction import ReconstructionParams, reconstruct
 from echogui.core.session import Session
 from echogui.devices import acquisition as acq
+from echogui.devices import capture, motion
+from echogui.devices.capture import plan_sweep_start
+from echogui.devices.motion import planned_duration
 from echogui.devices.robot import kinematics as kin
 from echogui.devices.robot.errors import RobotDisconnected
-from echogui.devices.safety import SafetyEnvelope, SafetyViolation, verify_approved
-from scipy.spatial.transform import Rotation
+from echogui.devices.safety import SafetyEnvelope
+
+from acquisition_helpers import LAYOUT, chained, distance_to_segment, manifest, short_sweeps, still
 
 # One xdist worker for the live-world tests (see tests/gui/test_flow.py).
 pytestmark = [pytest.mark.usefixtures("no_leaked_threads"), pytest.mark.xdist_group("live_world")]
 
-LAYOUT = planning.DEFAULT_LAYOUT
 T_FT = kin.tcp_transform()
 
 
@@ -35,201 +36,34 @@ def gate(cell_config):
     return SafetyEnvelope(cell_config())
 
 
-def short_sweeps(n: int = 2, length_m: float = 0.10):
-    """The planned sweeps over a shorter stretch of chest (0.2 m of travel each at the planned
-    5 cm/s), so a fault test does not spend 20 s sweeping."""
-    return planning.sweep_paths(planning.chest_region(LAYOUT), planning.NOMINAL_T_C_L, length_m=length_m)[:n]
-
-
-def distance_to_segment(p, a, b):
-    d = b - a
-    s = np.clip((p - a) @ d / (d @ d), 0.0, 1.0)
-    return np.linalg.norm(p - (a + s[:, None] * d), axis=1), s
-
-
-def manifest(session) -> dict:
-    return json.loads((session.path / "session.json").read_text())
-
-
-def still(robot, seconds: float = 0.1) -> float:
-    """How far the TCP moves over `seconds` (m)."""
-    a = robot.state().T_B_C[:3, 3]
-    time.sleep(seconds)
-    return float(np.linalg.norm(robot.state().T_B_C[:3, 3] - a))
-
-
-# ------------------------------------------------------------------------- planning (gate only)
-
-
-def _chained(gate, motions, T_from, T_to):
-    """The motions are sealed approvals, each starting where the previous ended."""
-    for m in motions:
-        verify_approved(m)
-    np.testing.assert_allclose(motions[0].T_from, T_from, atol=1e-9)
-    for a, b in zip(motions[:-1], motions[1:]):
-        np.testing.assert_allclose(b.T_from[:3, 3], a.T_to[:3, 3], atol=1e-6)
-        np.testing.assert_allclose(b.q_from, a.q_to, atol=1e-6)
-    np.testing.assert_allclose(motions[-1].T_to, T_to, atol=1e-6)
-    for m in motions:
-        assert gate.contains_positions(m.T_path[:, :3, 3]).all()
-
-
-def test_a_transfer_the_gate_refuses_is_retried_slower_then_via_waypoints(gate, fast):
-    poses = planning.calibration_poses(LAYOUT.board_T_B, n=20, seed=0)
-    slow = deep = None
-    for k in range(len(poses) - 1):
-        a, b = poses[k], poses[k + 1]
-        for q in (kin.ik_solutions(a, T_FT)):
-            if not (np.all(np.isfinite(q)) and kin.within_joint_limits(q)):
-                continue
-            try:
-                gate.approve_linear(a, b, fast.move_speed_m_s, fast.move_acc_m_s2, q_from=q)
-                continue
-            except SafetyViolation as exc:
-                assert "too fast" in str(exc)
-            try:
-                gate.approve_linear(a, b, fast.min_move_speed_m_s, fast.move_acc_m_s2, q_from=q)
-                slow = slow or (a, b, q)
-            except SafetyViolation:
-                deep = deep or (a, b, q)
-        if slow and deep:
-            break
-    assert slow and deep, "the default tour no longer has a move the gate refuses at transfer speed"
-    a, b, q = slow
-    ms = acq.plan_transfer(gate, a, q, b, fast)
-    _chained(gate, ms, a, b)
-    assert len(ms) == 1 and ms[0].speed < fast.move_speed_m_s  # slower, same straight line
-    a, b, q = deep
-    ms = acq.plan_transfer(gate, a, q, b, fast)
-    _chained(gate, ms, a, b)
-    assert len(ms) > 1  # no straight line at any speed: through waypoints
-    # the waypoints are lifted: the path rises above both ends
-    assert max(m.T_path[:, 2, 3].max() for m in ms) > max(a[2, 3], b[2, 3]) + 0.05
-
-
-def test_a_target_outside_the_envelope_is_refused_with_the_gates_reasons(gate, fast):
-    a = planning.calibration_poses(LAYOUT.board_T_B, n=20, seed=0)[0]
-    into_chest = make_T(kin.tool_down_rotation(), planning.chest_region(LAYOUT).center_B - [0, 0, 0.05])
-    with pytest.raises(acq.PlanRefused, match="body region") as e:
-        acq.plan_transfer(gate, a, None, into_chest, fast)
-    assert e.value.reasons and not e.value.partial
-
-
-def test_joint_moves_never_carry_the_tip_faster_than_the_gates_tcp_limit(gate):
-    """The gate bounds a joint move's joint speeds only; the planner also keeps the probe tip
-    under the gate's TCP speed limit along the swing (here: from the board across the base to
-    the first sweep, where 1 rad/s on the base would carry the tip at ~0.5 m/s)."""
-    params = acq.AcquisitionParams()
-    pose = planning.calibration_poses(LAYOUT.board_T_B, n=20, seed=0)[0]
-    sweep = planning.sweep_paths(planning.chest_region(LAYOUT), planning.NOMINAL_T_C_L)[0]
-    ms = acq.plan_transfer(gate, pose, None, sweep.T_start, params)
-    _chained(gate, ms, pose, sweep.T_start)
-    joints = [m for m in ms if m.kind == "joint"]
-    assert joints, [m.kind for m in ms]
-    cap = gate.config.max_tcp_speed_m_s
-    for m in joints:
-        assert acq.joint_move_peak_tcp_speed(m) <= cap + 1e-9
-        uncapped = gate.approve_joint(m.q_from, m.q_to, params.joint_speed_rad_s, params.joint_acc_rad_s2)
-        assert acq.joint_move_peak_tcp_speed(uncapped) > cap  # the cap is what slowed it
-        assert m.speed < params.joint_speed_rad_s
-    # the peak is measured on the sampled path: finite differences at the cruise speed
-    m = joints[0]
-    v = np.linalg.norm(np.diff(m.T_path[:, :3, 3], axis=0), axis=1) / np.diff(m.s) * m.speed / m.length
-    assert v.max() == pytest.approx(acq.joint_move_peak_tcp_speed(m))
-
-
 def test_each_sweep_starts_at_the_end_the_robot_reaches_sooner(gate):
     """From the board the straight move reaches the head end of the first sweep (4.9 s)
     where the feet end takes a detour across the base (8.1 s); the second sweep then starts
     where the first ended. Either way it is the planned line."""
     params = acq.AcquisitionParams()
     poses = planning.calibration_poses(LAYOUT.board_T_B, n=20, seed=0)
-    tour = acq.plan_calibration_tour(gate, kin.DEFAULT_START_TCP, kin.default_start_q(T_FT),
+    tour = motion.plan_calibration_tour(gate, kin.DEFAULT_START_TCP, kin.default_start_q(T_FT),
                                      poses[planning.calibration_tour(poses, kin.DEFAULT_START_TCP)], params)
     last = tour[-1][-1]
     st = type("State", (), {"T_B_C": np.asarray(last.T_to), "q": np.asarray(last.q_to)})()
     p1, p2 = planning.sweep_paths(planning.chest_region(LAYOUT), planning.NOMINAL_T_C_L)
-    ms, first, end = acq._plan_sweep_start(gate, st, p1, params)
-    _chained(gate, ms, st.T_B_C, first)
-    forward = acq.plan_transfer(gate, st.T_B_C, st.q, p1.T_start, params)
-    backward = acq.plan_transfer(gate, st.T_B_C, st.q, p1.T_end, params)
-    quicker = min((forward, p1.T_start), (backward, p1.T_end), key=lambda o: sum(acq._duration(m) for m in o[0]))
+    ms, first, end = plan_sweep_start(gate, st, p1, params)
+    chained(gate, ms, st.T_B_C, first)
+    forward = motion.plan_transfer(gate, st.T_B_C, st.q, p1.T_start, params)
+    backward = motion.plan_transfer(gate, st.T_B_C, st.q, p1.T_end, params)
+    quicker = min((forward, p1.T_start), (backward, p1.T_end), key=lambda o: sum(planned_duration(m) for m in o[0]))
     np.testing.assert_array_equal(first, quicker[1])
     assert {first.tobytes(), end.tobytes()} == {p1.T_start.tobytes(), p1.T_end.tobytes()}
     # the second sweep: from the end of the first, its own nearer end, a short move
     st2 = type("State", (), {"T_B_C": end, "q": kin.ik_closest(end, np.asarray(ms[-1].q_to), T_FT)})()
-    ms2, first2, _ = acq._plan_sweep_start(gate, st2, p2, params)
+    ms2, first2, _ = plan_sweep_start(gate, st2, p2, params)
     assert abs((first2[:3, 3] - end[:3, 3]) @ planning.chest_region(LAYOUT).head_axis) < 1e-6  # same end
     assert np.linalg.norm(first2[:3, 3] - end[:3, 3]) < 0.10  # beside it, the sweeps' lateral spacing
-    assert sum(acq._duration(m) for m in ms2) < 1.5
+    assert sum(planned_duration(m) for m in ms2) < 1.5
     # without the option, the planned direction
-    _ms, first3, end3 = acq._plan_sweep_start(gate, st2, p2, acq.AcquisitionParams(sweep_from_either_end=False))
+    _ms, first3, end3 = plan_sweep_start(gate, st2, p2, acq.AcquisitionParams(sweep_from_either_end=False))
     np.testing.assert_array_equal(first3, p2.T_start)
     np.testing.assert_array_equal(end3, p2.T_end)
-
-
-def _near_body(cell_config):
-    """(the approach gate with a scanned chest surface as its obstacle, a pre-contact-like pose
-    5 cm off that surface, tilted 20 deg) - where the ordinary gate refuses everything."""
-    import dataclasses
-
-    c = planning.chest_region(LAYOUT)
-    g = np.linspace(-0.15, 0.15, 31)
-    x, y = np.meshgrid(g, g)
-    skin_z = LAYOUT.T_B_bed[2, 3] + 0.22
-    surface = np.c_[c.center_B[0] + x.ravel(), c.center_B[1] + y.ravel(), np.full(x.size, skin_z)]
-    near = SafetyEnvelope(dataclasses.replace(cell_config(), body_box_min_m=None, body_box_max_m=None))
-    near.update_obstacles(surface)
-    R = Rotation.from_rotvec(np.radians(20.0) * np.array([0.0, 1.0, 0.0])).as_matrix() @ kin.tool_down_rotation()
-    n = -R[:, 2]  # the outward normal the probe looks along
-    T = make_T(R, np.array([c.center_B[0] + 0.08, c.center_B[1], skin_z]) + 0.05 * n)
-    return near, T
-
-
-def test_retreat_from_the_precontact_pose_backs_out_along_the_probe_axis(gate, cell_config):
-    near, T_pre = _near_body(cell_config)
-    assert near.check_pose(T_pre).ok and not gate.check_pose(T_pre).ok
-    sweep = planning.sweep_paths(planning.chest_region(LAYOUT), planning.NOMINAL_T_C_L)[0]
-    # the bug: from there the gate refuses any transfer to a new sweep
-    with pytest.raises(acq.PlanRefused, match="body region"):
-        acq.plan_transfer(gate, T_pre, None, sweep.T_start, acq.AcquisitionParams())
-    params = acq.AcquisitionParams()
-    m = acq.plan_retreat(near, gate, T_pre, None, params)
-    verify_approved(m)
-    assert m.kind == "linear" and m.speed == params.retreat_speed_m_s
-    # straight back along -z_C (out of the patient), orientation unchanged
-    d = m.T_path[:, :3, 3] - T_pre[:3, 3]
-    along = d @ -T_pre[:3, 2]
-    assert np.linalg.norm(d - along[:, None] * -T_pre[:3, 2], axis=1).max() < 1e-9
-    assert np.all(np.diff(along) >= 0) and along[-1] > 0.01
-    np.testing.assert_allclose(m.T_path[:, :3, :3], np.broadcast_to(T_pre[:3, :3], m.T_path[:, :3, :3].shape),
-                               atol=1e-9)
-    # it ends where the ordinary gate accepts the pose, and not far beyond (margin + one step)
-    assert gate.check_pose(m.T_to).ok
-    short = T_pre.copy()
-    short[:3, 3] -= (along[-1] - params.retreat_margin_m - 0.006) * T_pre[:3, 2]
-    assert not gate.check_pose(short).ok
-    # and from there the transfer to the sweep passes
-    ms = acq.plan_transfer(gate, m.T_to, m.q_to, sweep.T_start, params)
-    _chained(gate, ms, m.T_to, sweep.T_start)
-    # nothing to do when the pose is clear already
-    assert acq.plan_retreat(near, gate, sweep.T_start, None, params) is None
-
-
-def test_a_retreat_the_gate_cannot_approve_is_refused_with_a_message(gate, cell_config):
-    near, T_pre = _near_body(cell_config)
-    # checked against the ordinary gate, the path starts inside its body region: refused
-    with pytest.raises(acq.PlanRefused, match="refuses the retreat") as e:
-        acq.plan_retreat(gate, gate, T_pre, None, acq.AcquisitionParams())
-    assert e.value.reasons and not e.value.partial
-    # a probe pointing up cannot back out upward
-    up = T_pre.copy()
-    up[:3, :3] = up[:3, :3] @ Rotation.from_rotvec([np.pi, 0.0, 0.0]).as_matrix()
-    with pytest.raises(acq.PlanRefused, match="pendant"):
-        acq.plan_retreat(near, gate, up, None, acq.AcquisitionParams())
-
-
-# ------------------------------------------------------------------------- plans refused before moving
 
 
 def test_a_degenerate_calibration_plan_is_refused_before_the_robot_moves(robot, lidar, envelope, session, fast):
@@ -238,7 +72,7 @@ def test_a_degenerate_calibration_plan_is_refused_before_the_robot_moves(robot, 
     before = robot.state().T_B_C
     t0 = time.monotonic()
     with pytest.raises(DegenerateCalibrationError, match="share one orientation") as e:
-        acq.calibrate_capture(robot, lidar, envelope, poses, session, params=fast)
+        capture.calibrate_capture(robot, lidar, envelope, poses, session, params=fast)
     assert "To fix" in str(e.value)
     time.sleep(0.1)  # the refusal takes milliseconds: let the state stream cover the window
     _, T = robot.history.window(t0 - 0.05, time.monotonic())
@@ -251,13 +85,13 @@ def test_a_plan_with_a_pose_outside_the_envelope_is_refused_before_moving(robot,
     poses[3, 2, 3] = LAYOUT.T_B_bed[2, 3] - 0.05  # below the mattress top
     before = robot.state().T_B_C
     with pytest.raises(acq.PlanRefused, match="pose 4: .*within 30 mm of the bed"):
-        acq.calibrate_capture(robot, lidar, envelope, poses, session, params=fast)
+        capture.calibrate_capture(robot, lidar, envelope, poses, session, params=fast)
     assert np.linalg.norm(robot.state().T_B_C[:3, 3] - before[:3, 3]) < 1e-6
     paths = short_sweeps()
     low = planning.SweepPath(paths[0].T_start, paths[0].T_end.copy(), 0.05)
     low.T_end[2, 3] = LAYOUT.T_B_bed[2, 3] + 0.15  # ends inside the chest envelope
     with pytest.raises(acq.PlanRefused, match="sweep 1: .*body region"):
-        acq.sweep_capture(robot, lidar, envelope, [low, paths[1]], session, params=fast)
+        capture.sweep_capture(robot, lidar, envelope, [low, paths[1]], session, params=fast)
     assert np.linalg.norm(robot.state().T_B_C[:3, 3] - before[:3, 3]) < 1e-6
     assert "sweeps" not in manifest(session)["files"]
 
@@ -273,13 +107,14 @@ def test_calibration_is_saved_after_every_pose_and_stop_keeps_what_was_captured(
         stages.append(stage)
         if stage.startswith("moving to pose"):  # what is on disk before each move
             e = manifest(session)["files"].get("calibration_capture")
-            on_disk.append(None if e is None else len(Session.open(session.path).load_calibration_capture()["tcp_poses"]))
+            on_disk.append(None if e is None else
+                           len(Session.open(session.path).load_calibration_capture()["tcp_poses"]))
         if stage == "moving to pose 3/20":
             stop.set()
 
     with pytest.raises(acq.AcquisitionAborted, match=r"stopped at pose 3/20: stopped by the operator \(2 of 20 poses "
                                                      r"captured, saved\)") as e:
-        acq.calibrate_capture(robot, lidar, envelope, poses, session, progress, stop,
+        capture.calibrate_capture(robot, lidar, envelope, poses, session, progress, stop,
                               dataclasses.replace(fast, revolutions_per_pose=2))
     assert e.value.partial and on_disk == [None, 1, 2]
     kept = Session.open(session.path).load_calibration_capture()
@@ -288,72 +123,6 @@ def test_calibration_is_saved_after_every_pose_and_stop_keeps_what_was_captured(
     np.testing.assert_allclose(kept["tcp_poses"], poses[:2], atol=1e-4)
     assert 900 < np.sum(kept["pose_index"] == 1) < 1100  # two whole revolutions, ~500 samples each
     assert still(robot) < 1e-5 and not lidar.scanning
-
-
-# ------------------------------------------------------------------------- moving
-
-
-def _precontact_target():
-    """A pre-contact pose over the left chest: tool tilted 20 deg, its tip 4 cm above the
-    chest envelope's top (the gate's clearance is 3 cm)."""
-    c = planning.chest_region(LAYOUT)
-    from scipy.spatial.transform import Rotation
-
-    R = Rotation.from_rotvec(np.radians(20.0) * np.array([0.0, 1.0, 0.0])).as_matrix() @ kin.tool_down_rotation()
-    return make_T(R, c.center_B + 0.08 * c.left_axis + [0.0, 0.02, 0.04])
-
-
-def test_move_to_pose_stays_inside_the_envelope_and_ends_along_the_normal(robot, envelope, fast):
-    target = _precontact_target()
-    seen = []
-    t0 = time.monotonic()
-    reached = acq.move_to_pose(robot, envelope, target, via_clearance_m=0.10,
-                               progress=lambda s, f: seen.append(f), params=fast)
-    t1 = time.monotonic()
-    assert np.linalg.norm(reached[:3, 3] - target[:3, 3]) < 0.001
-    assert np.degrees(np.arccos(np.clip((np.trace(reached[:3, :3].T @ target[:3, :3]) - 1) / 2, -1, 1))) < 0.1
-    t, T = robot.history.window(t0, t1)
-    p = T[:, :3, 3]
-    assert envelope.contains_positions(p[:: max(1, len(p) // 400)]).all()  # an independent look at the path
-    # the last 10 cm run along the target's tool axis (the skin normal), not across the chest
-    near = np.linalg.norm(p - target[:3, 3], axis=1) < 0.095
-    off_axis = np.linalg.norm(np.cross(p[near] - target[:3, 3], target[:3, 2]), axis=1)
-    assert near.sum() > 20 and off_axis.max() < 0.001
-    assert seen and seen[-1] == 1.0 and max(seen) <= 1.0
-
-
-def test_stop_stops_the_robot_at_once(robot, envelope, fast):
-    stop = threading.Event()
-    marks = {}
-
-    def progress(stage, fraction):
-        # STOP from the callback: the same thread, so the timing is deterministic
-        if "t0" not in marks:
-            marks["t0"] = time.monotonic()
-        elif time.monotonic() - marks["t0"] > 0.8 and not stop.is_set():
-            marks["speed"] = float(np.linalg.norm(robot.state().tcp_speed[:3]))
-            marks["stop"] = time.monotonic()
-            stop.set()
-
-    with pytest.raises(acq.AcquisitionAborted, match="stopped by the operator"):
-        acq.move_to_pose(robot, envelope, _precontact_target(), progress=progress, stop=stop, params=fast)
-    raised = time.monotonic()
-    assert marks["speed"] > 0.05  # it was moving when STOP came
-    time.sleep(0.5)
-    t, T = robot.history.window(marks["stop"], time.monotonic())
-    p = T[:, :3, 3]
-    moving = np.flatnonzero(np.linalg.norm(p - p[-1], axis=1) > 1e-5)
-    t_still = t[moving[-1] + 1] if moving.size else t[0]
-    # Robot side: the stop command reaches the controller within a control-loop tick and the
-    # stopL ramp (10 m/s² from 0.25 m/s) takes 25 ms and ~3 mm; the bounds leave room for a
-    # 2-core machine loaded by other jobs (latencies of 0.1-0.4 s have been seen there).
-    assert t_still - marks["stop"] < 0.3, f"still moving {t_still - marks['stop']:.3f} s after STOP"
-    assert np.linalg.norm(p - p[0], axis=1).max() < 0.03
-    assert raised - marks["stop"] < 0.5
-    assert still(robot) < 1e-5
-
-
-# ------------------------------------------------------------------------- sweeps
 
 
 def test_sweeps_record_only_while_sweeping_and_are_saved_as_they_go(robot, lidar, envelope, session, fast):
@@ -370,7 +139,7 @@ def test_sweeps_record_only_while_sweeping_and_are_saved_as_they_go(robot, lidar
     watcher.start()
     live = []
     try:
-        arrays, complete = acq.sweep_capture(robot, lidar, envelope, paths, session,
+        arrays, complete = capture.sweep_capture(robot, lidar, envelope, paths, session,
                                              on_samples=lambda b, i: live.append((len(b.t), i)), params=fast)
     finally:
         done.set()
@@ -432,7 +201,7 @@ def test_stop_mid_sweep_keeps_the_capture_marked_incomplete(world, robot, lidar,
 
     with pytest.raises(acq.AcquisitionAborted, match="stopped by the operator; the .* samples captured so far are "
                                                      "saved, marked incomplete") as e:
-        acq.sweep_capture(robot, lidar, envelope, short_sweeps(), session, stop=stop, on_samples=on_samples,
+        capture.sweep_capture(robot, lidar, envelope, short_sweeps(), session, stop=stop, on_samples=on_samples,
                           params=fast)
     assert e.value.partial
     assert manifest(session)["files"]["sweeps"]["complete"] is False
@@ -445,7 +214,7 @@ def test_lidar_unplugged_mid_sweep(world, robot, lidar, envelope, session, fast)
     marks = {}
     with pytest.raises(acq.AcquisitionError, match="during sweep 1/2: .*LiDAR.*; the .* samples captured so far "
                                                    "are saved, marked incomplete") as e:
-        acq.sweep_capture(robot, lidar, envelope, short_sweeps(), session,
+        capture.sweep_capture(robot, lidar, envelope, short_sweeps(), session,
                           on_samples=_inject_after(world, 5000, "lidar unplug", marks), params=fast)
     assert marks["reply"] == "ok"
     assert e.value.partial and not isinstance(e.value, acq.AcquisitionAborted)
@@ -462,7 +231,7 @@ def test_lidar_unplugged_mid_sweep(world, robot, lidar, envelope, session, fast)
 def test_random_bytes_on_the_line_are_resynchronised_and_the_capture_completes(world, robot, lidar, envelope,
                                                                               session, fast):
     marks = {}
-    arrays, complete = acq.sweep_capture(robot, lidar, envelope, short_sweeps(), session,
+    arrays, complete = capture.sweep_capture(robot, lidar, envelope, short_sweeps(), session,
                                          on_samples=_inject_after(world, 5000, "lidar inject_garbage 100000", marks),
                                          params=fast)
     assert marks["reply"] == "ok" and complete
@@ -504,7 +273,7 @@ def test_protective_stop_mid_sweep_aborts_it_and_recovery_works(world, robot, li
     paths = short_sweeps()
     with pytest.raises(acq.AcquisitionError, match="during sweep 1/2: .*protective stop.*recover the protective "
                                                    "stop.*saved, marked incomplete") as e:
-        acq.sweep_capture(robot, lidar, envelope, paths, session,
+        capture.sweep_capture(robot, lidar, envelope, paths, session,
                           on_samples=_inject_after(world, 5000, "pstop", marks), params=fast)
     assert marks["reply"] == "ok" and e.value.partial
     assert robot.state().protective_stopped and still(robot) < 1e-5
@@ -512,7 +281,7 @@ def test_protective_stop_mid_sweep_aborts_it_and_recovery_works(world, robot, li
     robot.recover_protective_stop()
     assert robot.fault() is None
     again = Session.create(tmp_path, "after-recovery")
-    arrays, complete = acq.sweep_capture(robot, lidar, envelope, paths[:1], again, params=fast)
+    arrays, complete = capture.sweep_capture(robot, lidar, envelope, paths[:1], again, params=fast)
     assert complete and len(arrays["lidar_t"]) > 4 * 5000
     # it ran the whole line, from whichever end was reached sooner (sweep_from_either_end)
     at = robot.state().T_B_C[:3, 3]
@@ -542,7 +311,7 @@ def test_robot_lost_mid_sweep_is_detected_within_half_a_second(world, lidar, ses
         try:
             with pytest.raises(acq.AcquisitionError, match="during sweep 1/2: .*state stream lost.*connection to "
                                                            "the robot was lost.*saved, marked incomplete") as e:
-                acq.sweep_capture(robot, lidar, envelope, short_sweeps(), session,
+                capture.sweep_capture(robot, lidar, envelope, short_sweeps(), session,
                                   on_samples=_inject_after(world, 5000, f"drop {mode}", marks), params=fast)
             raised = time.monotonic()
         finally:
