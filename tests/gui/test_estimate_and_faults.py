@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 
-from echogui.gui.steps import StepState
+from echogui.workflow.steps import StepState
 from gui_helpers import make_session, simulated_session
 
 
@@ -81,19 +81,3 @@ def test_device_faults_give_one_clear_message_each(window, qtbot):
     # the app stays usable: STOP still works
     with qtbot.waitSignal(window.stop_requested, timeout=1000):
         window.stop_button.click()
-
-
-def test_method_line_says_whether_the_shape_model_moved_the_point():
-    from echogui.gui.pages.estimate import method_text
-
-    used = {"method": "ours", "registration_info": {"best_atlas": "male_heavy", "shape_model": {
-        "used": True, "rms_m": 0.0022, "shift_m": 0.0094}}}
-    assert method_text(used) == ("Method ours: best atlas male_heavy; shape model fitted (2.2 mm off the scan), "
-                                 "point moved 9.4 mm from the atlases'")
-    refused = {"method": "ours", "registration_info": {"best_atlas": "template:male", "shape_model": {
-        "used": False, "reason": "only 12 model/scan pairs within 8 mm"}}}
-    assert method_text(refused).endswith("shape model not used: only 12 model/scan pairs within 8 mm")
-    assert method_text({"method": "paper", "registration_info": {}}) == "Method paper"
-    assert method_text({"method": "multiatlas", "registration_info": {"best_atlas": "x"}}) == \
-        "Method multiatlas: best atlas x"
-    assert method_text({}) == ""

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from echogui.gui.steps import StepState
+from echogui.workflow.steps import StepState
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900), pytest.mark.xdist_group("live_world")]
 SRC = Path(__file__).resolve().parents[2] / "src"

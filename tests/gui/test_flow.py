@@ -15,7 +15,7 @@ import json
 import numpy as np
 import pytest
 
-from echogui.gui.steps import StepState
+from echogui.workflow.steps import StepState
 
 # The live-world tests share one xdist worker (--dist loadgroup): two worlds, two apps and
 # VTK on 2 cores starve the simulated controller's 500 Hz stream.

@@ -9,7 +9,7 @@ import pytest
 from PySide6.QtCore import Qt
 from PySide6.QtWidgets import QApplication
 
-from echogui.gui.steps import STEPS, StepState
+from echogui.workflow.steps import STEPS, StepState
 from gui_helpers import known_cloud, make_session, pose_dict
 
 
@@ -166,7 +166,8 @@ def test_default_speeds_come_from_one_place(qtbot, settings):
     revolution settings is devices.acquisition's default, and the dialog says which number."""
     from echogui.core.planning import DEFAULT_SWEEP_SPEED_M_S, sweep_paths
     from echogui.devices.acquisition import AcquisitionParams
-    from echogui.gui.settings import AppSettings, SettingsDialog
+    from echogui.gui.settings import SettingsDialog
+    from echogui.workflow.settings import AppSettings
 
     s = AppSettings()
     assert s.sweep_speed_mm_s == 1000 * DEFAULT_SWEEP_SPEED_M_S == 50.0

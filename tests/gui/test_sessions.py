@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 
-from echogui.gui.steps import StepState
+from echogui.workflow.steps import StepState
 from gui_helpers import known_cloud, make_session
 
 

@@ -107,6 +107,7 @@ def run(args) -> int:
     from echogui.core.session import Session
     from echogui.workflow.control import Stopped
     from echogui.workflow.exam import ExamFailed, run_exam
+    from echogui.workflow.report import method_text
 
     options = options_from(args)
     session = Session.create_at(Path(args.output), name="exam", meta={"profile": args.profile, "source": "echogui exam"})
@@ -136,6 +137,8 @@ def run(args) -> int:
           f"{'converged' if report.converged else 'NOT converged'}"
           + (", at the pre-contact pose" if report.moved else "")
           + "; " + ", ".join(f"{k} {v:.0f} s" for k, v in report.timings_s.items()))
+    if method_text(report.pose):
+        print(method_text(report.pose))
     if not report.converged:
         print(f"echogui exam: not converged: {report.pose.get('reason', '')}", file=sys.stderr)
         return 3

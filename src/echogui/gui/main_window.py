@@ -25,6 +25,7 @@ from PySide6.QtWidgets import (
 
 from echogui.core import phantoms
 from echogui.core.errors import InputError
+from echogui.core.geometry import transform_points
 from echogui.core.planning import DEFAULT_LAYOUT, NOMINAL_T_C_L
 from echogui.devices.safety import SafetyConfig, SafetyEnvelope
 from echogui.gui.pages.calibrate import CalibratePage
@@ -34,11 +35,12 @@ from echogui.gui.pages.marker import MarkerPage
 from echogui.gui.pages.review import ReviewPage
 from echogui.gui.pages.sweeps import SweepsPage
 from echogui.gui.session_controller import SessionController
-from echogui.gui.settings import AppSettings, SettingsDialog, load_settings, save_settings
+from echogui.gui.settings import SettingsDialog, load_settings, save_settings
 from echogui.gui.status import StatusArea
 from echogui.gui.workers import TaskRunner
 from echogui.gui.wizard import Wizard
 from echogui.workflow.calibrate import board_points_B
+from echogui.workflow.settings import AppSettings
 from echogui.workflow.status import DeviceStatus
 
 log = logging.getLogger(__name__)
@@ -190,8 +192,8 @@ class MainWindow(QMainWindow):
             return
         layout = self._layout()
         bed, board = phantoms.load_bed(), phantoms.load_board()
-        v.show_bed(_apply(layout.T_B_bed, bed.vertices), bed.faces)
-        v.show_mesh("board", _apply(layout.board_T_B, board.vertices), board.faces, color="#d9c8a9")
+        v.show_bed(transform_points(layout.T_B_bed, bed.vertices), bed.faces)
+        v.show_mesh("board", transform_points(layout.board_T_B, board.vertices), board.faces, color="#d9c8a9")
         self._show_safety_plane(self.controller.devices.envelope if self.controller.devices else None)
         v.view_isometric()
 
@@ -440,8 +442,3 @@ class MainWindow(QMainWindow):
 def _copy_session(src: Path, dest: Path, ctx) -> Path:
     shutil.copytree(src, dest)
     return dest
-
-
-def _apply(T: np.ndarray, vertices) -> np.ndarray:
-    v = np.asarray(vertices, float)
-    return v @ T[:3, :3].T + T[:3, 3]

@@ -17,10 +17,10 @@ from PySide6.QtCore import QObject, Signal, Slot
 
 from echogui.core.session import Session
 from echogui.devices.interfaces import Robot
-from echogui.gui.settings import AppSettings
 from echogui.gui.workers import DeviceMonitor
 from echogui.workflow.connect import DeviceSet
 from echogui.workflow.examination import Examination
+from echogui.workflow.settings import AppSettings
 from echogui.workflow.status import DeviceStatus
 
 log = logging.getLogger(__name__)

@@ -65,7 +65,8 @@ class StatusArea(QFrame):
         else:
             health = self.lidar_health or "?"
             colour = OK if health.lower() == "good" else WARN
-            rate_s = f"scanning {lidar.samples_per_s / 1000:.1f} kS/s, {lidar.rpm / 60:.1f} Hz" if lidar.scanning else "idle"
+            rate_s = (f"scanning {lidar.samples_per_s / 1000:.1f} kS/s, {lidar.rpm / 60:.1f} Hz" if lidar.scanning
+                      else "idle")
             self.lidar.setText(f"{_dot(colour)} health {health}, {rate_s}")
         robot = snap.robot
         if robot is None:

@@ -2,25 +2,18 @@
 
 Scene layers by name: bed, safety plane, TCP frame + LiDAR scan plane, sweep paths, live
 points, calibration lines, and the Estimate stages (raw, preprocessed, aligned template,
-p_S + normal + probe frame). Each layer can be shown/hidden.
+p_S + normal + probe frame). Each layer can be shown/hidden. The layers' meshes are built
+without Qt (`echogui.drawing`); this widget puts them on screen through VTK's native Qt
+widget (`gui.vtk_view`, which says why not pyvistaqt's).
 
-The view is VTK's own Qt widget (`vtkmodules.qt.QVTKRenderWindowInteractor`, a native child
-window that VTK draws into with its own OpenGL context) under pyvista's plotting API
-(`ViewPlotter`), not pyvistaqt's `QtInteractor`. That one is a QOpenGLWidget, which switches
-the whole top-level window to OpenGL composition: every label or progress-bar repaint anywhere
-in the window then recomposed the full 1600x1000 window (13 ms idle, 40+ ms under load with
-software GL), on the main thread. With the native child window a label repaint costs < 1 ms
-and a frame costs only the VTK render itself (benchmarks/gui_latency.py).
-
-Frames are drawn on a render thread (`_RenderThread`; VTK releases the GIL while it renders),
-because under Xvfb/llvmpipe one frame takes 20-160 ms and the GUI thread (STOP included) must
-not wait for it. Every update only marks the view dirty; a single-shot timer hands a frame to
-the thread at most `max_render_hz` times a second. The scene has one lock (`_SceneLock`):
-frames, Qt events given to VTK and every call that changes the scene hold it, so a rare change
-(a new layer, the camera) may wait for the frame being drawn; the sensor-rate changes (live
-points, the TCP pose) do not touch VTK when they arrive but are written into it at the
-hand-off, while the thread is idle. Live points are decimated for display only (reservoir
-sampling) and written in place into a preallocated buffer.
+Frames are drawn on a render thread, because under Xvfb/llvmpipe one frame takes 20-160 ms
+and the GUI thread (STOP included) must not wait for it. Every update only marks the view
+dirty; a single-shot timer hands a frame to the thread at most `max_render_hz` times a
+second. The scene lock is held by frames, by Qt events given to VTK and by every call that
+changes the scene, so a rare change (a new layer, the camera) may wait for the frame being
+drawn; the sensor-rate changes (live points, the TCP pose) do not touch VTK when they arrive
+but are written into it at the hand-off, while the thread is idle. Live points are a uniform
+sample of the stream for display only, written in place into a preallocated buffer.
 
 `ECHOGUI_VIEWPORT_THREAD=0` draws the frames on the GUI thread instead (same throttle): only
 Mesa (llvmpipe, under Xvfb) is tested with the render thread, and a GPU driver that does not
@@ -31,364 +24,19 @@ let an OpenGL context move between threads must not cost the operator the 3D vie
 from __future__ import annotations
 
 import functools
-import inspect
-import logging
 import os
-import threading
 import time
 
 import numpy as np
 import pyvista as pv
-from pyvista.plotting.plotter import BasePlotter
-from pyvista.plotting.render_window_interactor import RenderWindowInteractor
-from PySide6.QtCore import QThread, QTimer, Signal, Slot
+from PySide6.QtCore import QTimer, Signal, Slot
 from PySide6.QtWidgets import QVBoxLayout, QWidget
 
 from echogui.core.geometry import SECTOR_DEG
-
-log = logging.getLogger(__name__)
-
-COLOURS = {
-    "bed": "#9aa5b1",
-    "safety_plane": "#e8a33d",
-    "tcp": "#222222",
-    "scan_plane": "#3d8be8",
-    "live": "#2f9e44",
-    "raw": "#5c7cfa",
-    "preprocessed": "#12b886",
-    "aligned_template": "#f76707",
-    "shape_model": "#7048e8",
-    "probe_point": "#e03131",
-    "probe_normal": "#e03131",
-    "marker": "#be4bdb",
-    "calibration_lines": "#f03e3e",
-    "path_ok": "#2f9e44",
-    "path_bad": "#e03131",
-    "precontact": "#fab005",
-}
-
-
-def decimate(points: np.ndarray, max_points: int, seed: int = 0) -> np.ndarray:
-    """A fixed-seed random subset (stable between frames, unlike striding a growing array)."""
-    points = np.asarray(points, dtype=float).reshape(-1, 3)
-    if len(points) <= max_points:
-        return points
-    idx = np.random.default_rng(seed).choice(len(points), size=max_points, replace=False)
-    idx.sort()
-    return points[idx]
-
-
-def _segments(starts: np.ndarray, ends: np.ndarray) -> pv.PolyData:
-    starts = np.asarray(starts, float).reshape(-1, 3)
-    ends = np.asarray(ends, float).reshape(-1, 3)
-    pts = np.empty((2 * len(starts), 3))
-    pts[0::2], pts[1::2] = starts, ends
-    return pv.line_segments_from_points(pts)
-
-
-class _SceneLock:
-    """A re-entrant lock for the VTK scene. Leaving its outermost level releases the OpenGL
-    context if this thread made it current: a GLX context is current in one thread at a time,
-    and VTK makes it current by itself (a frame, but also e.g. removing an actor, which frees
-    its buffers), so whichever thread holds the scene next finds it free."""
-
-    def __init__(self):
-        self._lock = threading.RLock()
-        self._local = threading.local()
-        self.ren_win = None
-
-    def acquire(self, blocking: bool = True) -> bool:
-        if not self._lock.acquire(blocking):
-            return False
-        self._local.depth = getattr(self._local, "depth", 0) + 1
-        return True
-
-    def release(self) -> None:
-        try:
-            self._local.depth -= 1
-            if self._local.depth == 0:
-                rw = self.ren_win
-                if rw is not None and rw.IsCurrent():
-                    rw.ReleaseCurrent()
-        finally:
-            self._lock.release()
-
-    def __enter__(self):
-        self.acquire()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.release()
-
-
-def _view_widget_class():
-    """VTK's Qt widget on a plain QWidget base (a native window VTK renders into)."""
-    import vtkmodules.qt
-
-    vtkmodules.qt.QVTKRWIBase = "QWidget"  # the default; set in case anything changed it
-    import vtkmodules.vtkRenderingOpenGL2  # noqa: F401 - the render window factory
-    from vtkmodules.qt.QVTKRenderWindowInteractor import QVTKRenderWindowInteractor
-
-    class ViewWidget(QVTKRenderWindowInteractor):
-        """Every VTK call from a Qt event holds the scene lock; the interactor never renders
-        itself (its EnableRender is off): an event that changes the view asks for a frame."""
-
-        lock = None  # the plotter's scene lock, set by ViewPlotter
-        changed = None  # callable: the view needs a new frame
-        resize_pending = False
-
-        def _getPixelRatio(self):  # noqa: N802 - VTK's name
-            # VTK's version looks the screen up under the mouse cursor; the widget knows its own.
-            return self.devicePixelRatioF()
-
-        def _locked(self, handler, ev, changes: bool = True, wait: bool = True):
-            # wait=False: an event VTK can do without (the pointer passing over the view) is
-            # dropped rather than kept waiting for a frame being drawn
-            if self.lock is None:  # not wired to a plotter yet
-                return
-            if not self.lock.acquire(blocking=wait):
-                return
-            try:
-                handler(self, ev)
-            finally:
-                self.lock.release()
-            if changes and self.changed is not None:
-                self.changed()
-
-        def paintEvent(self, ev):  # noqa: N802 - Qt names from here on
-            # an expose (mapped, uncovered, resized): a new frame, from the render thread
-            if self.changed is not None:
-                self.changed()
-
-        def resizeEvent(self, ev):
-            # a resize (a banner appearing, the splitter moved) during a frame is applied at the
-            # next frame (Viewport._apply_pending) instead of waiting for this one
-            self.resize_pending = True
-            self._locked(type(self).apply_resize, ev, wait=False)
-
-        def apply_resize(self, _ev=None):
-            if self.resize_pending:
-                self.resize_pending = False
-                QVTKRenderWindowInteractor.resizeEvent(self, None)  # uses the widget's size only
-
-        def mousePressEvent(self, ev):
-            self._locked(QVTKRenderWindowInteractor.mousePressEvent, ev)
-
-        def mouseReleaseEvent(self, ev):
-            self._locked(QVTKRenderWindowInteractor.mouseReleaseEvent, ev)
-
-        def mouseMoveEvent(self, ev):
-            # without a button held a move changes nothing (no frame needed, no need to wait)
-            dragging = bool(ev.buttons())
-            self._locked(QVTKRenderWindowInteractor.mouseMoveEvent, ev, changes=dragging, wait=dragging)
-
-        def wheelEvent(self, ev):
-            self._locked(QVTKRenderWindowInteractor.wheelEvent, ev)
-
-        def keyPressEvent(self, ev):
-            self._locked(QVTKRenderWindowInteractor.keyPressEvent, ev)
-
-        def keyReleaseEvent(self, ev):
-            self._locked(QVTKRenderWindowInteractor.keyReleaseEvent, ev, changes=False)
-
-        def enterEvent(self, ev):
-            self._locked(QVTKRenderWindowInteractor.enterEvent, ev, changes=False, wait=False)
-
-        def leaveEvent(self, ev):
-            self._locked(QVTKRenderWindowInteractor.leaveEvent, ev, changes=False, wait=False)
-
-        def closeEvent(self, ev):  # finalizes the render window
-            self._locked(QVTKRenderWindowInteractor.closeEvent, ev, changes=False)
-
-    return ViewWidget
-
-
-class ViewPlotter(BasePlotter):
-    """pyvista's plotting API (add_mesh, actors, camera, view_xy, close...) on VTK's native Qt
-    widget. `interactor` is the QWidget to put in a layout.
-
-    Frames may be drawn on another thread (Viewport's render thread), so the scene has a lock:
-    every BasePlotter method, every Qt event handed to VTK and every frame hold it, and a frame
-    releases the OpenGL context afterwards (a GLX context is current in one thread at a time)."""
-
-    def __init__(self, parent: QWidget | None = None, multi_samples: int = 0, lighting: str = "none"):
-        self._lock = _SceneLock()
-        self.interactor = _view_widget_class()(parent)
-        self.interactor.lock = self._lock
-        BasePlotter.__init__(self, lighting=lighting)
-        self.ren_win = self.interactor.GetRenderWindow()
-        self._lock.ren_win = self.ren_win
-        self.ren_win.SetMultiSamples(int(multi_samples))
-        for renderer in self.renderers:
-            renderer.view_isometric()
-            self.ren_win.AddRenderer(renderer)
-        self.iren = RenderWindowInteractor(self, interactor=self.interactor._Iren)
-        # pyvista observes every mouse move (for its own widgets); nothing here needs it
-        self.iren.interactor.RemoveObservers("MouseMoveEvent")
-        self.iren.initialize()
-        self.enable_trackball_style()
-        # The interactor style would render on every mouse move, on the GUI thread: frames are
-        # asked for instead (ViewWidget.changed) and drawn where the owner decides.
-        self.iren.interactor.EnableRenderOff()
-        self.ren_win.ReleaseCurrent()
-        self._first_time = False  # BasePlotter.render renders only after this
-
-    @property
-    def lock(self) -> _SceneLock:
-        return self._lock
-
-    def render(self) -> None:
-        """Draw a frame now, on the calling thread (under the scene lock)."""
-        with self._lock:
-            if self._closed or self.ren_win is None:
-                return
-            BasePlotter.render(self)  # leaving the lock releases the context
-
-    def grab_image(self):
-        """The current frame as a QImage (for screenshots: QWidget.grab cannot see a native
-        OpenGL window)."""
-        from PySide6.QtGui import QImage
-        from vtkmodules.util.numpy_support import vtk_to_numpy
-
-        with self._lock:
-            if self._closed or self.ren_win is None:
-                return None
-            BasePlotter.render(self)
-            w, h = self.ren_win.GetSize()
-            import vtkmodules.vtkCommonCore as cc
-
-            arr = cc.vtkUnsignedCharArray()
-            self.ren_win.GetRGBACharPixelData(0, 0, w - 1, h - 1, 1, arr)
-        # RGB only (the background's alpha is 0); VTK's rows go bottom-up
-        rgb = np.ascontiguousarray(vtk_to_numpy(arr).reshape(h, w, 4)[::-1, :, :3])
-        return QImage(rgb.data, w, h, 3 * w, QImage.Format_RGB888).copy()
-
-    def close(self) -> None:
-        with self._lock:
-            if self._closed:
-                return
-            widget = self.interactor
-            widget.changed = None
-            ren_win = widget._RenderWindow
-            iren = widget._Iren
-            super().close()  # rendering off, renderers cleared, the render window finalized
-            try:
-                widget.Finalize()
-            except RuntimeError:  # the Qt side is already gone
-                pass
-            # Break the reference cycles that run through VTK (the widget's bound methods are
-            # observers of its own interactor; the render window holds pyvista's renderers):
-            # Python's collector cannot see those, and they would keep all of it alive.
-            iren.RemoveAllObservers()
-            ren_win.RemoveAllObservers()
-            renderers = ren_win.GetRenderers()
-            renderers.InitTraversal()
-            for _ in range(renderers.GetNumberOfItems()):
-                r = renderers.GetNextItem()
-                if r is not None:
-                    ren_win.RemoveRenderer(r)
-
-
-def _locked_method(fn):
-    @functools.wraps(fn)
-    def locked(self, *args, **kwargs):
-        with self._lock:
-            return fn(self, *args, **kwargs)
-
-    return locked
-
-
-# Every BasePlotter method of ViewPlotter holds the scene lock (tests and tools call the
-# plotter directly, e.g. plotter.view_xy(), while a frame may be drawn on the render thread).
-for _name in dir(BasePlotter):
-    if _name.startswith("__") or _name in ViewPlotter.__dict__:
-        continue
-    _attr = inspect.getattr_static(BasePlotter, _name)
-    if inspect.isfunction(_attr):
-        setattr(ViewPlotter, _name, _locked_method(_attr))
-del _name, _attr
-
-
-def _yield_cpu_to_the_gui() -> None:
-    """Run the frames' threads (the calling one and Mesa's llvmpipe rasterizers, when the GL is
-    software) at nice +5, like the estimate's process: on busy cores the GUI thread and the
-    device threads go first, a frame only comes later. Linux only (per-thread nice)."""
-    try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 5)
-        for tid in os.listdir("/proc/self/task"):
-            with open(f"/proc/self/task/{tid}/comm") as f:
-                if f.read().startswith("llvmpipe"):
-                    os.setpriority(os.PRIO_PROCESS, int(tid), 5)
-    except (AttributeError, OSError):
-        pass
-
-
-class _RenderThread(QThread):
-    """Draws the Viewport's frames, so that a frame (20-100 ms with software OpenGL) never
-    blocks the GUI thread: VTK releases the GIL while it renders. The GUI thread hands a frame
-    over only while this thread is idle (Viewport._hand_off) and hears back by `frame_done`."""
-
-    frame_done = Signal()
-
-    def __init__(self, view: "Viewport"):
-        super().__init__()
-        self.setObjectName("viewport-render")
-        self._view = view
-        self.wake = threading.Event()
-        self.stopping = False
-
-    def run(self) -> None:
-        _yield_cpu_to_the_gui()
-        view = self._view
-        while True:
-            self.wake.wait()
-            self.wake.clear()
-            if self.stopping:
-                return
-            try:
-                view._draw_frame()
-            except Exception:  # a frame must never end the thread (the view would freeze)
-                log.exception("viewport frame failed")
-            finally:
-                view._frame_busy = False
-                self.frame_done.emit()
-
-
-class _LiveCloud:
-    """The live points' VTK data: one preallocated float32 buffer that VTK reads in place, and
-    vertex cells for the first n points. An update copies the reservoir into the buffer; the
-    cells are rebuilt only while the reservoir fills (its size changes)."""
-
-    def __init__(self, capacity: int):
-        import vtkmodules.vtkCommonCore as cc
-
-        self.buf = np.zeros((max(1, int(capacity)), 3), np.float32)
-        self.poly = pv.PolyData()
-        self.n = -1
-        self._pts = cc.vtkPoints()
-        self._pts.SetDataTypeToFloat()
-        self.poly.SetPoints(self._pts)
-
-    def update(self, points: np.ndarray) -> None:
-        import vtkmodules.vtkCommonCore as cc
-        import vtkmodules.vtkCommonDataModel as dm
-        from vtkmodules.util.numpy_support import numpy_to_vtk, numpy_to_vtkIdTypeArray
-
-        n = min(len(points), len(self.buf))
-        self.buf[:n] = points[:n]
-        if n != self.n:
-            self.n = n
-            self._view = self.buf[:n]  # VTK reads this memory; keep the view alive
-            arr = numpy_to_vtk(self._view, deep=False, array_type=cc.VTK_FLOAT)
-            self._pts.SetData(arr)
-            cells = dm.vtkCellArray()
-            cells.SetData(numpy_to_vtkIdTypeArray(np.arange(n + 1, dtype=np.int64), deep=True),
-                          numpy_to_vtkIdTypeArray(np.arange(n, dtype=np.int64), deep=True))
-            self.poly.SetVerts(cells)
-        else:
-            self._pts.GetData().Modified()
-            self._pts.Modified()
-        self.poly.Modified()
+from echogui.drawing import meshes
+from echogui.drawing.meshes import COLOURS, Glyph
+from echogui.drawing.points import StreamSample, decimate
+from echogui.gui.vtk_view import LiveCloud, RenderThread, ViewPlotter
 
 
 def _scene(fn):
@@ -437,13 +85,10 @@ class Viewport(QWidget):
         self._frame_busy = False  # a frame is being drawn on the render thread
         self._layers: dict[str, list[str]] = {}  # layer -> actor names
         self._visible: dict[str, bool] = {}
-        # live points: the GUI thread's reservoir, copied into VTK's buffer at the next frame
-        self._live_res = np.empty((self.max_display_points, 3))
-        self._live_n = 0  # points in the reservoir
-        self._live_count = 0  # points seen
-        self._live_rng = np.random.default_rng(0)
+        # live points: the GUI thread's sample of the stream, copied into VTK's buffer at the next frame
+        self._live = StreamSample(self.max_display_points)
         self._live_pending = False
-        self._live_cloud: _LiveCloud | None = None
+        self._live_cloud: LiveCloud | None = None
         self._pending_place: dict[str, np.ndarray] = {}  # layer -> pose for the next frame
         self._tcp_last = None  # (T_B_C, T_C_L) last drawn by show_tcp
         self._fan_key = None
@@ -456,9 +101,10 @@ class Viewport(QWidget):
         if iren is not None:
             iren.add_observer("LeftButtonPressEvent", self._on_press)
             iren.add_observer("LeftButtonReleaseEvent", self._on_release)
-        self._thread: _RenderThread | None = None
+        self._thread: RenderThread | None = None
         if render_thread:
-            self._thread = _RenderThread(self)
+            # looked up at every frame (tests wrap _draw_frame to see where frames are drawn)
+            self._thread = RenderThread(lambda: self._draw_frame(), self._frame_finished)
             self._thread.frame_done.connect(self._on_frame_done)
             self._thread.start()
         self.plotter.interactor.changed = self.request_render
@@ -500,6 +146,10 @@ class Viewport(QWidget):
         self.plotter.render()
         self.last_render_s = time.perf_counter() - t0
 
+    def _frame_finished(self) -> None:
+        """On the render thread, before it says so (`frame_done`): a change may hand over again."""
+        self._frame_busy = False
+
     @Slot()
     def _on_frame_done(self) -> None:
         if self._closed:
@@ -537,8 +187,8 @@ class Viewport(QWidget):
             self._live_pending = False
             new = self._live_cloud is None or not self.has_layer("live")
             if new:
-                self._live_cloud = _LiveCloud(self.max_display_points)
-            self._live_cloud.update(self._live_res[:self._live_n])
+                self._live_cloud = LiveCloud(self.max_display_points)
+            self._live_cloud.update(self._live.points)
             if new:
                 self._add("live", self._live_cloud.poly, color=COLOURS["live"], point_size=2.0,
                           render_points_as_spheres=False, pickable=False)
@@ -596,6 +246,10 @@ class Viewport(QWidget):
         for name in self._layers.pop(layer, []):
             self.plotter.remove_actor(name, render=False)
         self.request_render()
+
+    def _add_glyphs(self, layer: str, glyphs: list[Glyph]) -> None:
+        for g in glyphs:
+            self._add(layer, g.mesh, name_suffix=g.suffix, pickable=False, **g.style)
 
     @_scene
     def _add(self, layer: str, mesh, name_suffix: str = "", **kw) -> None:
@@ -670,32 +324,18 @@ class Viewport(QWidget):
     @_scene
     def show_bed(self, vertices: np.ndarray | None = None, faces: np.ndarray | None = None,
                  bounds_m: tuple | None = None) -> None:
-        if vertices is not None and faces is not None:
-            f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-            cells = np.hstack([np.full((len(f), 1), 3), f]).ravel()
-            mesh = pv.PolyData(np.asarray(vertices, float), cells)
-        else:
-            b = bounds_m or (-0.45, 0.45, -1.0, 1.0, -0.18, 0.0)
-            mesh = pv.Box(bounds=b)
         # Opaque on purpose: a translucent actor adds a render pass to every frame (llvmpipe).
-        self._add("bed", mesh, color=COLOURS["bed"], pickable=False)
+        self._add("bed", meshes.bed(vertices, faces, bounds_m), color=COLOURS["bed"], pickable=False)
 
     @_scene
     def show_mesh(self, layer: str, vertices: np.ndarray, faces: np.ndarray, color: str = "#cccccc",
                   opacity: float = 1.0) -> None:
-        f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-        cells = np.hstack([np.full((len(f), 1), 3), f]).ravel()
-        self._add(layer, pv.PolyData(np.asarray(vertices, float), cells), color=color, opacity=opacity,
-                  pickable=False)
+        self._add(layer, meshes.triangle_mesh(vertices, faces), color=color, opacity=opacity, pickable=False)
 
     @_scene
     def show_safety_plane(self, point_m: np.ndarray, normal: np.ndarray, size_m: float = 1.2) -> None:
-        plane = pv.Plane(center=np.asarray(point_m, float), direction=np.asarray(normal, float),
-                         i_size=size_m, j_size=size_m, i_resolution=8, j_resolution=8)
-        # A grid of lines rather than a translucent sheet: it shows the plane without
-        # hiding what is behind it, and stays in the opaque (cheap) render pass.
-        self._add("safety_plane", plane.extract_all_edges(), color=COLOURS["safety_plane"], line_width=1.5,
-                  pickable=False)
+        self._add("safety_plane", meshes.plane_grid(point_m, normal, size_m), color=COLOURS["safety_plane"],
+                  line_width=1.5, pickable=False)
 
     def show_tcp(self, T_B_C: np.ndarray, T_C_L: np.ndarray | None = None,
                  sector_deg: tuple[float, float] = SECTOR_DEG, range_m: float = 0.5) -> None:
@@ -714,10 +354,7 @@ class Viewport(QWidget):
             return
         self._tcp_last = (T_B_C.copy(), None if T_C_L is None else T_C_L.copy())
         if not self.has_layer("tcp"):
-            axis_len = 0.06
-            for i, c in enumerate(("#e03131", "#2f9e44", "#1c7ed6")):
-                self._add("tcp", _segments(np.zeros(3), axis_len * np.eye(3)[i]), name_suffix=f"_{i}", color=c,
-                          line_width=3, pickable=False)
+            self._add_glyphs("tcp", meshes.frame_axes())
         self._place("tcp", T_B_C)
         if T_C_L is None:
             if self.has_layer("scan_plane"):
@@ -725,13 +362,7 @@ class Viewport(QWidget):
             return
         if not self.has_layer("scan_plane") or self._fan_key != (tuple(sector_deg), range_m):
             self.clear_layer("scan_plane")
-            th = np.deg2rad(np.linspace(sector_deg[0], sector_deg[1], 24))
-            fan_L = np.c_[range_m * np.cos(th), range_m * np.sin(th), np.zeros_like(th)]
-            pts_L = np.vstack([[0, 0, 0], fan_L])
-            n = len(th)
-            tris = np.hstack([np.full((n - 1, 1), 3), np.zeros((n - 1, 1), int),
-                              np.arange(1, n)[:, None], np.arange(2, n + 1)[:, None]]).ravel()
-            self._add("scan_plane", pv.PolyData(pts_L, tris).extract_all_edges(), color=COLOURS["scan_plane"],
+            self._add("scan_plane", meshes.scan_fan(sector_deg, range_m), color=COLOURS["scan_plane"],
                       line_width=1.0, pickable=False)
             self._fan_key = (tuple(sector_deg), range_m)
         self._place("scan_plane", T_B_C @ T_C_L)
@@ -756,9 +387,7 @@ class Viewport(QWidget):
 
     # --- live points ------------------------------------------------------------------
     def clear_live_points(self) -> None:
-        self._live_n = 0
-        self._live_count = 0
-        self._live_rng = np.random.default_rng(0)
+        self._live.clear()
         self.clear_layer("live")
 
     def append_live_points(self, points: np.ndarray) -> None:
@@ -768,76 +397,33 @@ class Viewport(QWidget):
         pts = np.asarray(points, float).reshape(-1, 3)
         if len(pts) == 0:
             return
-        res, n, cap = self._live_res, self._live_n, len(self._live_res)
-        k = min(cap - n, len(pts))
-        if k > 0:
-            res[n:n + k] = pts[:k]
-            self._live_n = n = n + k
-        rest, seen = pts[k:], self._live_count + k
-        if len(rest):
-            # point i of the rest (the (seen+i+1)-th overall) enters with probability cap/(seen+i+1)
-            n_total = seen + np.arange(1, len(rest) + 1)
-            slot = (self._live_rng.random(len(rest)) * n_total).astype(np.int64)
-            take = slot < cap
-            res[slot[take]] = rest[take]
-        self._live_count += len(pts)
+        self._live.add(pts)
         self._live_pending = True
         self.request_render()
 
     @property
     def live_point_count(self) -> int:
-        return self._live_count
+        return self._live.seen
 
     # --- calibration, paths, pose ----------------------------------------------------
-    @_scene
-    def show_segments(self, layer: str, starts: np.ndarray, ends: np.ndarray, color: str | None = None,
-                      line_width: float = 3.0) -> None:
-        starts = np.asarray(starts, float).reshape(-1, 3)
-        if len(starts) == 0:
-            self.clear_layer(layer)
-            return
-        self.clear_layer(layer)
-        self._add(layer, _segments(starts, ends), color=color or COLOURS.get(layer, "#444444"),
-                  line_width=line_width, pickable=False)
-
     @_scene
     def show_paths(self, paths: list[tuple[np.ndarray, np.ndarray, bool]]) -> None:
         """Planned sweep paths as (start_xyz, end_xyz, approved) — green if approved, red if not."""
         self.clear_layer("paths")
-        for i, (a, b, ok) in enumerate(paths):
-            self._add("paths", _segments(a, b), name_suffix=f"_{i}",
-                      color=COLOURS["path_ok" if ok else "path_bad"], line_width=5, pickable=False)
-            self._add("paths", pv.Sphere(radius=0.008, center=np.asarray(a, float)), name_suffix=f"_s{i}",
-                      color=COLOURS["path_ok" if ok else "path_bad"], pickable=False)
+        self._add_glyphs("paths", meshes.sweep_paths(paths))
 
     @_scene
     def show_probe_pose(self, point_m: np.ndarray, normal: np.ndarray, T_B_probe: np.ndarray | None = None,
                         precontact_m: np.ndarray | None = None, arrow_m: float = 0.08) -> None:
         self.clear_layer("probe")
-        p = np.asarray(point_m, float)
-        n = np.asarray(normal, float)
-        n = n / (np.linalg.norm(n) or 1.0)
-        self._add("probe", pv.Sphere(radius=0.008, center=p), name_suffix="_p", color=COLOURS["probe_point"],
-                  pickable=False)
-        self._add("probe", pv.Arrow(start=p, direction=n, scale=arrow_m), name_suffix="_n",
-                  color=COLOURS["probe_normal"], pickable=False)
-        if T_B_probe is not None:
-            T = np.asarray(T_B_probe, float)
-            ends = T[:3, 3] + 0.05 * T[:3, :3].T
-            for i, c in enumerate(("#e03131", "#2f9e44", "#1c7ed6")):
-                self._add("probe", _segments(T[:3, 3], ends[i]), name_suffix=f"_a{i}", color=c, line_width=4,
-                          pickable=False)
-        if precontact_m is not None:
-            self._add("probe", pv.Sphere(radius=0.006, center=np.asarray(precontact_m, float)),
-                      name_suffix="_pre", color=COLOURS["precontact"], pickable=False)
+        self._add_glyphs("probe", meshes.probe_pose(point_m, normal, T_B_probe, precontact_m, arrow_m))
 
     @_scene
     def show_marker(self, point_m: np.ndarray | None) -> None:
         if point_m is None:
             self.clear_layer("marker")
             return
-        self._add("marker", pv.Sphere(radius=0.012, center=np.asarray(point_m, float)), color=COLOURS["marker"],
-                  pickable=False)
+        self._add("marker", meshes.marker(point_m), color=COLOURS["marker"], pickable=False)
 
     # --- picking --------------------------------------------------------------------
     @_scene

@@ -1,6 +1,6 @@
 """The wizard: step list on the left (state icons/colours), pages in a stack, Back / Next.
 
-Steps unlock from the controller's data (`steps.step_states`), never from the order the
+Steps unlock from the examination's data (`workflow.steps.step_states`), never from the order the
 operator clicked in; a locked step cannot be entered.
 """
 
@@ -18,7 +18,7 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
-from echogui.gui.steps import STEPS, TITLES, StepState, step_states
+from echogui.workflow.steps import STEPS, TITLES, StepState, step_states
 
 STATE_COLOURS = {
     StepState.LOCKED: "#adb5bd",
@@ -91,7 +91,8 @@ class Wizard(QWidget):
     # --- state ------------------------------------------------------------------------
     @Slot()
     def refresh(self) -> None:
-        self.states = step_states(self.controller)
+        c = self.controller
+        self.states = step_states(c, c.connected, c.settings)
         for step, (state, why) in self.states.items():
             item = self._items[step]
             item.setIcon(state_icon(state))

@@ -20,7 +20,7 @@ from PySide6.QtCore import QObject, QThread, QTimer, Signal, Slot
 
 from echogui.devices.interfaces import Lidar, Robot
 from echogui.workflow.child_process import ChildFailed, one_line, run_in_child
-from echogui.workflow.control import Stopped
+from echogui.workflow.control import Stopped, Throttled
 from echogui.workflow.status import DeviceStatus, read_status
 
 log = logging.getLogger(__name__)
@@ -45,20 +45,9 @@ class TaskContext:
 
     def __init__(self, emit_progress: Callable[[str, float], None], cancel_event: threading.Event,
                  emit_data: Callable[[object], None] | None = None):
-        self._emit = emit_progress
+        self.progress = Throttled(emit_progress)  # (stage, fraction), to the GUI at ~20 Hz
         self._emit_data = emit_data
         self.cancel_event = cancel_event
-        self._last_emit = 0.0
-        self._last_stage = None
-
-    def progress(self, stage: str, fraction: float) -> None:
-        # Algorithms may report thousands of times a second; the GUI needs ~20 Hz, but a
-        # stage change or completion is always passed on.
-        now = time.monotonic()
-        if stage != self._last_stage or fraction >= 1.0 or now - self._last_emit >= 0.05:
-            self._last_emit = now
-            self._last_stage = stage
-            self._emit(str(stage), float(fraction))
 
     def data(self, obj: object) -> None:
         """Hand intermediate data (e.g. live points) to the GUI thread."""

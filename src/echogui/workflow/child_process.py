@@ -16,29 +16,13 @@ import time
 import traceback
 from typing import Callable
 
-from echogui.workflow.control import Progress, StopToken, Stopped, no_progress
+from echogui.workflow.control import Progress, StopToken, Stopped, Throttled, no_progress
 
 log = logging.getLogger(__name__)
 
 
 class ChildFailed(RuntimeError):
     """The step raised in the child (its message: the exception's first line) or the child died."""
-
-
-class _QueueProgress:
-    """`progress` inside the child: at most ~20 messages a second, but every stage change and
-    the completion are passed on (algorithms may report thousands of times a second)."""
-
-    def __init__(self, q):
-        self._q = q
-        self._last_emit = 0.0
-        self._last_stage = None
-
-    def __call__(self, stage: str, fraction: float) -> None:
-        now = time.monotonic()
-        if stage != self._last_stage or fraction >= 1.0 or now - self._last_emit >= 0.05:
-            self._last_emit, self._last_stage = now, stage
-            self._q.put(("progress", str(stage), float(fraction)))
 
 
 def one_line(exc: BaseException) -> str:
@@ -54,7 +38,7 @@ def _child_main(fn, q, stop) -> None:
     except (AttributeError, OSError):
         pass
     try:
-        result = fn(progress=_QueueProgress(q), stop=stop)
+        result = fn(progress=Throttled(lambda stage, f: q.put(("progress", stage, f))), stop=stop)
     except Stopped:
         q.put(("stopped",))
     except BaseException as exc:  # everything goes back to the parent as one message

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
-from PySide6.QtCore import Qt, Slot
-from PySide6.QtWidgets import QLabel, QMessageBox, QVBoxLayout, QWidget
+from typing import Callable
+
+from PySide6.QtCore import Qt
+from PySide6.QtWidgets import QLabel, QMessageBox, QPushButton, QVBoxLayout, QWidget
 
 from echogui.gui.workers import TaskRunner
 from echogui.workflow.move import NO_SCAN_TO_RETREAT, retreat_distance, tcp_now
@@ -28,11 +30,14 @@ class Page(QWidget):
             help_label.setStyleSheet("color: #555;")
             self.layout_.addWidget(help_label)
         self.retreat_box: QMessageBox | None = None  # open while asking to retreat from the body
-        self.retreat_confirm_button = None
-        self._retreat_start = None
+        self.retreat_confirm_button: QPushButton | None = None
 
-    def runner(self, name: str) -> TaskRunner:
+    def runner(self, name: str, **slots) -> TaskRunner:
+        """A task runner of this page, its signals (progress, data, finished, failed,
+        cancelled, done) connected to the slots given by those names."""
         r = TaskRunner(f"{self.step}-{name}", self)
+        for signal, slot in slots.items():
+            getattr(r, signal).connect(slot)
         self._runners.append(r)
         return r
 
@@ -59,31 +64,43 @@ class Page(QWidget):
             c.error.emit(f"Cannot start {what}", NO_SCAN_TO_RETREAT)
             return
         speed = 1000.0 * params.retreat_speed_m_s
-        box = QMessageBox(QMessageBox.Warning, "Retreat first?",
-                          "The probe is near the patient (for instance at the pre-contact pose), where the safety "
-                          f"envelope refuses the transfer to {what}.\n\n"
-                          f"The robot will first back out {d * 1000:.0f} mm along the probe axis at {speed:.0f} mm/s "
-                          f"to a safe height, then start {what}.\n\n"
-                          "Is the path clear? STOP (Esc / Space) halts the robot.", QMessageBox.Cancel, self)
-        self.retreat_confirm_button = box.addButton("Retreat and start", QMessageBox.AcceptRole)
-        box.setDefaultButton(QMessageBox.Cancel)
-        box.finished.connect(self._on_retreat_box_finished)
-        self.retreat_box = box
-        self._retreat_start = start
-        box.open()  # window-modal but not blocking: the event loop (and STOP) keep running
 
-    @Slot(int)
-    def _on_retreat_box_finished(self, _code: int) -> None:
-        box, self.retreat_box = self.retreat_box, None
-        start, self._retreat_start = self._retreat_start, None
-        if box is None or start is None:
-            return
-        confirmed = box.clickedButton() is self.retreat_confirm_button
-        box.deleteLater()
-        if confirmed:
-            start(True)
-        else:
-            self.controller.message.emit("Not started: the probe stays where it is")
+        def answered(confirmed: bool) -> None:
+            self.retreat_box = None
+            if confirmed:
+                start(True)
+            else:
+                c.message.emit("Not started: the probe stays where it is")
+
+        self.retreat_box, self.retreat_confirm_button = self.ask(
+            QMessageBox.Warning, "Retreat first?",
+            "The probe is near the patient (for instance at the pre-contact pose), where the safety envelope refuses "
+            f"the transfer to {what}.\n\nThe robot will first back out {d * 1000:.0f} mm along the probe axis at "
+            f"{speed:.0f} mm/s to a safe height, then start {what}.\n\n"
+            "Is the path clear? STOP (Esc / Space) halts the robot.", "Retreat and start", answered)
+
+    def ask(self, icon, title: str, text: str, accept: str,
+            on_answer: Callable[[bool], None]) -> tuple[QMessageBox, QPushButton]:
+        """A question whose default button is Cancel; window-modal but not blocking (the event
+        loop, and STOP, keep running). `on_answer(confirmed)` when it closes."""
+        box = QMessageBox(icon, title, text, QMessageBox.Cancel, self)
+        button = box.addButton(accept, QMessageBox.AcceptRole)
+        box.setDefaultButton(QMessageBox.Cancel)
+
+        def finished(_code: int) -> None:
+            confirmed = box.clickedButton() is button
+            box.deleteLater()
+            on_answer(confirmed)
+
+        box.finished.connect(finished)
+        box.open()
+        return box, button
+
+    def report_failure(self, title: str, message: str, label: QLabel, text: str) -> None:
+        """This step failed: `text` on the page's `label`, the step marked failed, the window told."""
+        label.setText(f"{text}: {message}")
+        self.controller.set_failed(self.step, message)
+        self.controller.error.emit(title, message)
 
     def on_enter(self) -> None:
         """Called when the page becomes current: refresh from the controller, set the view."""

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import datetime as dt
 from pathlib import Path
 
 import numpy as np
@@ -13,25 +12,9 @@ from echogui.core.calibration import CalibrationResult, DiversityReport, load_ca
 from echogui.core.planning import DEFAULT_LAYOUT
 from echogui.gui.workers import Step
 from echogui.workflow.calibrate import CalibrationRun, board_points_B, calibrate
+from echogui.workflow.report import calibration_age_text
 from echogui.gui.pages.base import Page, wrapped_label
 from echogui.gui.plots import CalibrationPlots
-
-def age_text(created_utc: str | None) -> str:
-    if not created_utc:
-        return "age unknown"
-    try:
-        t = dt.datetime.fromisoformat(str(created_utc).replace("Z", "+00:00"))
-    except ValueError:
-        return "age unknown"
-    if t.tzinfo is None:
-        t = t.replace(tzinfo=dt.timezone.utc)
-    s = max(0, int((dt.datetime.now(dt.timezone.utc) - t).total_seconds()))
-    if s < 3600:
-        return f"{s // 60} min old"
-    if s < 86400 * 2:
-        return f"{s // 3600} h {s % 3600 // 60} min old"
-    return f"{s // 86400} days old"
-
 
 class CalibratePage(Page):
     step = "calibrate"
@@ -71,11 +54,9 @@ class CalibratePage(Page):
         self.layout_.addWidget(self.report)
         self.pending = None  # a computed but not yet accepted result
         self.pending_board_points = None
-        self._runner = self.runner("calibrate")
-        self._runner.progress.connect(self._on_progress)
-        self._runner.finished.connect(self._on_finished)
-        self._runner.failed.connect(self._on_failed)
-        self._runner.cancelled.connect(self._on_cancelled)
+        self._runner = self.runner("calibrate",
+                                   progress=self._on_progress, finished=self._on_finished, failed=self._on_failed,
+                                   cancelled=self._on_cancelled)
         self.run_button.clicked.connect(self.start)
         self.cancel_button.clicked.connect(self.cancel)
         self.accept_button.clicked.connect(self.accept)
@@ -97,13 +78,7 @@ class CalibratePage(Page):
         ok_last = bool(last) and Path(last).is_file()
         self.reuse_button.setEnabled(ok_last and not busy)
         if ok_last:
-            try:
-                import json
-
-                created = json.loads(Path(last).read_text()).get("created_utc")
-            except (OSError, ValueError):
-                created = None
-            self.last_label.setText(f"Last valid calibration: {last} ({age_text(created)})")
+            self.last_label.setText(f"Last valid calibration: {last} ({calibration_age_text(last)})")
         else:
             self.last_label.setText("No previous calibration to reuse.")
         if c.calibration is not None and self.pending is None:
@@ -202,9 +177,7 @@ class CalibratePage(Page):
     @Slot(str)
     def _on_failed(self, message: str) -> None:
         self.progress.hide()
-        self.progress_label.setText(f"Calibration failed: {message}")
-        self.controller.set_failed("calibrate", message)
-        self.controller.error.emit("Calibration failed", message)
+        self.report_failure("Calibration failed", message, self.progress_label, "Calibration failed")
         self._refresh()
 
     @Slot()

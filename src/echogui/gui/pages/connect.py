@@ -56,16 +56,11 @@ class ConnectPage(Page):
         self.layout_.addWidget(self.progress)
         self.layout_.addWidget(self.state_label)
         self.layout_.addStretch(1)
-        self._connect_runner = self.runner("connect")
-        self._connect_runner.progress.connect(self._on_progress)
-        self._connect_runner.finished.connect(self._on_connected)
-        self._connect_runner.failed.connect(self._on_failed)
-        self._connect_runner.cancelled.connect(self._on_cancelled)
-        self._disconnect_runner = self.runner("disconnect")
-        self._disconnect_runner.done.connect(self._refresh)
-        self._recover_runner = self.runner("recover")
-        self._recover_runner.finished.connect(self._on_recovered)
-        self._recover_runner.failed.connect(self._on_recover_failed)
+        self._connect_runner = self.runner("connect",
+                                           progress=self._on_progress, finished=self._on_connected,
+                                           failed=self._on_failed, cancelled=self._on_cancelled)
+        self._disconnect_runner = self.runner("disconnect", done=self._refresh)
+        self._recover_runner = self.runner("recover", finished=self._on_recovered, failed=self._on_recover_failed)
         self.recover_button.clicked.connect(self.recover)
         controller.status.connect(self._on_status)
         self.connect_button.clicked.connect(self.start_connect)
@@ -132,24 +127,15 @@ class ConnectPage(Page):
         d = self.controller.devices
         if d is None or d.robot is None or self._recover_runner.running or self.recover_box is not None:
             return
-        box = QMessageBox(QMessageBox.Question, "Unlock the protective stop?",
-                          "Has the cause of the protective stop been checked, and is the patient safe?",
-                          QMessageBox.Cancel, self)
-        self.recover_confirm = box.addButton("Unlock", QMessageBox.AcceptRole)
-        box.setDefaultButton(QMessageBox.Cancel)
-        box.finished.connect(self._on_recover_answer)
-        self.recover_box = box
-        box.open()
+        self.recover_box, self.recover_confirm = self.ask(
+            QMessageBox.Question, "Unlock the protective stop?",
+            "Has the cause of the protective stop been checked, and is the patient safe?", "Unlock",
+            self._on_recover_answer)
 
-    @Slot(int)
-    def _on_recover_answer(self, _code: int) -> None:
-        box, self.recover_box = self.recover_box, None
-        if box is None:
-            return
-        confirmed = box.clickedButton() is self.recover_confirm
-        box.deleteLater()
+    def _on_recover_answer(self, confirmed: bool) -> None:
+        self.recover_box = None
         d = self.controller.devices
-        if not confirmed or d is None or d.robot is None or self._recover_runner.running:
+        if not confirmed or d is None or self._recover_runner.running:
             return
         self.state_label.setText("Unlocking the protective stop…")
         self._recover_runner.start(partial(_recover, d.robot))
@@ -184,9 +170,7 @@ class ConnectPage(Page):
     @Slot(str)
     def _on_failed(self, message: str) -> None:
         self.progress.hide()
-        self.state_label.setText(f"Could not connect: {message}")
-        self.controller.set_failed("connect", message)
-        self.controller.error.emit("Could not connect", message)
+        self.report_failure("Could not connect", message, self.state_label, "Could not connect")
         self._refresh()
 
     @Slot()

@@ -21,6 +21,7 @@ from PySide6.QtWidgets import (
 from echogui.gui.pages.base import Page, wrapped_label
 from echogui.gui.workers import Step
 from echogui.workflow.estimate import estimate_params, run_estimate
+from echogui.workflow.report import method_text, number
 
 AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
 LAYERS = (("raw", "raw cloud"), ("preprocessed", "preprocessed"), ("aligned_template", "aligned template"),
@@ -79,12 +80,9 @@ class EstimatePage(Page):
         self.layout_.addWidget(box)
         self.layout_.addStretch(1)
         self._stage_rows: dict[str, tuple[QLabel, QProgressBar]] = {}
-        self._runner = self.runner("estimate")
-        self._runner.progress.connect(self._on_progress)
-        self._runner.finished.connect(self._on_finished)
-        self._runner.failed.connect(self._on_failed)
-        self._runner.cancelled.connect(self._on_cancelled)
-        self._runner.done.connect(self._refresh)
+        self._runner = self.runner("estimate",
+                                   progress=self._on_progress, finished=self._on_finished, failed=self._on_failed,
+                                   cancelled=self._on_cancelled, done=self._refresh)
         self.run_button.clicked.connect(self.start)
         self.cancel_button.clicked.connect(self._runner.cancel)
         for sig in (controller.cloud_changed, controller.pose_changed):
@@ -160,8 +158,8 @@ class EstimatePage(Page):
         self.controller.set_estimate(result, params=self.params_dict())
         if not bool(result.pose.get("converged", True)):
             self.controller.error.emit("Estimate did not converge",
-                                       f"best fitness {_num(result.pose.get('fitness'), 3)} (scale "
-                                       f"{_num(result.pose.get('scale'), 2)}): check the pose before moving, "
+                                       f"best fitness {number(result.pose.get('fitness'), 3)} (scale "
+                                       f"{number(result.pose.get('scale'), 2)}): check the pose before moving, "
                                        "or reprocess with other parameters")
         # Show the stages, not the raw cloud they came from (raw stays one click away).
         self.toggles["raw"].setChecked(False)
@@ -170,9 +168,7 @@ class EstimatePage(Page):
 
     @Slot(str)
     def _on_failed(self, message: str) -> None:
-        self.stage_label.setText(f"Failed: {message}")
-        self.controller.set_failed("estimate", message)
-        self.controller.error.emit("Estimate failed", message)
+        self.report_failure("Estimate failed", message, self.stage_label, "Failed")
 
     @Slot()
     def _on_cancelled(self) -> None:
@@ -185,9 +181,10 @@ class EstimatePage(Page):
             self.results.setText("")
             return
         r = self.controller.estimate_result
-        lines = [f"<b>Template {pose.get('template')}</b>, scale {_num(pose.get('scale'), 2)}, "
-                 f"fitness {_num(pose.get('fitness'), 3)}, inlier RMSE {_num(1000 * pose.get('inlier_rmse_m', np.nan), 2)} mm, "
-                 f"converged {pose.get('converged')}, total {_num(pose.get('elapsed_s'), 2)} s"]
+        rmse_mm = number(1000 * pose.get("inlier_rmse_m", np.nan), 2)
+        lines = [f"<b>Template {pose.get('template')}</b>, scale {number(pose.get('scale'), 2)}, "
+                 f"fitness {number(pose.get('fitness'), 3)}, inlier RMSE {rmse_mm} mm, "
+                 f"converged {pose.get('converged')}, total {number(pose.get('elapsed_s'), 2)} s"]
         how = method_text(pose)
         if how:
             lines.append(how)
@@ -196,7 +193,7 @@ class EstimatePage(Page):
             # the stages, not every sub-step and CPU counter (those are in the session's pose.json)
             main = {k.removesuffix("_s"): v for k, v in dict(timings).items()
                     if "." not in k and "_cpu" not in k}
-            lines.append("Timings: " + ", ".join(f"{k} {_num(v, 2)} s" for k, v in main.items()))
+            lines.append("Timings: " + ", ".join(f"{k} {number(v, 2)} s" for k, v in main.items()))
         stages = r.preprocess.stages if r is not None else None
         if stages:
             lines.append("Preprocessing: " + " → ".join(f"{s.name} {s.count:,}" for s in stages))
@@ -230,28 +227,3 @@ class EstimatePage(Page):
     def _toggle(self, layer: str, on: bool) -> None:
         if self.viewport is not None:
             self.viewport.set_visible(layer, on)
-
-
-def method_text(pose: dict) -> str:
-    """How the point was found, in one line: the method, the best atlas, and whether the
-    shape model moved it (and if not, why). Empty for methods without atlases."""
-    info = pose.get("registration_info") or {}
-    method = pose.get("method") or ""
-    if not isinstance(info, dict) or "best_atlas" not in info:
-        return f"Method {method}" if method else ""
-    text = f"Method {method}: best atlas {info['best_atlas']}"
-    sm = info.get("shape_model")
-    if isinstance(sm, dict):
-        if sm.get("used"):
-            text += (f"; shape model fitted ({_num(1000 * sm.get('rms_m', np.nan), 1)} mm off the scan), "
-                     f"point moved {_num(1000 * sm.get('shift_m', np.nan), 1)} mm from the atlases'")
-        else:
-            text += f"; shape model not used: {sm.get('reason', '?')}"
-    return text
-
-
-def _num(v, digits: int) -> str:
-    try:
-        return f"{float(v):.{digits}f}"
-    except (TypeError, ValueError):
-        return "?"

@@ -2,48 +2,21 @@
 
 from __future__ import annotations
 
-
 import numpy as np
 from PySide6.QtCore import Signal, Slot
 from PySide6.QtWidgets import QHBoxLayout, QMessageBox, QProgressBar, QPushButton
-from scipy.spatial.transform import Rotation
 
 from echogui.gui.pages.base import Page, wrapped_label
-from echogui.gui.pages.estimate import method_text
 from echogui.gui.workers import Step
 from echogui.workflow.move import move_to_pose, precontact_pose
+from echogui.workflow.report import pose_rows
 
 
 def pose_text(pose: dict, T_pre: np.ndarray | None) -> str:
-    p = 1000.0 * np.asarray(pose["probe_point_m"], float)
-    n = np.asarray(pose["probe_normal"], float)
-    T = np.asarray(pose["probe_pose"], float)
-    rv = np.rad2deg(Rotation.from_matrix(T[:3, :3]).as_rotvec())
-    rpy = Rotation.from_matrix(T[:3, :3]).as_euler("xyz", degrees=True)
-    tilt = np.rad2deg(np.arccos(np.clip(n[2] / (np.linalg.norm(n) or 1), -1, 1)))
-    rows = [
-        ("p_S (probe point)", f"x {p[0]:.1f}  y {p[1]:.1f}  z {p[2]:.1f} mm"),
-        ("n_S (outward normal)", f"({n[0]:.3f}, {n[1]:.3f}, {n[2]:.3f}) — {tilt:.1f}° from +z_B"),
-        ("probe orientation", f"rotvec ({rv[0]:.1f}, {rv[1]:.1f}, {rv[2]:.1f})°; roll/pitch/yaw "
-                              f"({rpy[0]:.1f}, {rpy[1]:.1f}, {rpy[2]:.1f})°"),
-    ]
-    if T_pre is not None:
-        q = 1000.0 * T_pre[:3, 3]
-        rows.append(("pre-contact TCP", f"x {q[0]:.1f}  y {q[1]:.1f}  z {q[2]:.1f} mm"))
-    how = method_text(pose)
-    if how:
-        rows.append(("method", how.removeprefix("Method ")))
-    rows.append(("template / scale / fitness",
-                 f"{pose.get('template')} / {_fmt(pose.get('scale'), 2)} / {_fmt(pose.get('fitness'), 3)}"
-                 + ("" if pose.get("converged", True) else " — <span style='color:#e03131'>NOT converged</span>")))
+    rows = pose_rows(pose, T_pre)
+    if not pose.get("converged", True):
+        rows[-1] = (rows[-1][0], rows[-1][1] + " — <span style='color:#e03131'>NOT converged</span>")
     return "<table>" + "".join(f"<tr><td><b>{k}</b>&nbsp;&nbsp;</td><td>{v}</td></tr>" for k, v in rows) + "</table>"
-
-
-def _fmt(v, digits: int) -> str:
-    try:
-        return f"{float(v):.{digits}f}"
-    except (TypeError, ValueError):
-        return "?"
 
 
 class ReviewPage(Page):
@@ -77,12 +50,9 @@ class ReviewPage(Page):
         self.layout_.addWidget(self.state_label)
         self.layout_.addStretch(1)
         self.confirm_box: QMessageBox | None = None
-        self._runner = self.runner("move")
-        self._runner.progress.connect(self._on_progress)
-        self._runner.finished.connect(self._on_finished)
-        self._runner.failed.connect(self._on_failed)
-        self._runner.cancelled.connect(self._on_cancelled)
-        self._runner.done.connect(self._refresh)
+        self._runner = self.runner("move",
+                                   progress=self._on_progress, finished=self._on_finished, failed=self._on_failed,
+                                   cancelled=self._on_cancelled, done=self._refresh)
         self.move_button.clicked.connect(self.ask_move)
         self.export_button.clicked.connect(self.export_requested)
         for sig in (controller.pose_changed, controller.devices_changed):
@@ -128,25 +98,14 @@ class ReviewPage(Page):
         if T is None or not self.controller.connected or self.busy:
             return
         q = 1000.0 * T[:3, 3]
-        box = QMessageBox(QMessageBox.Warning, "Move the robot?",
-                          "The robot will move to the pre-contact pose\n"
-                          f"x {q[0]:.1f}  y {q[1]:.1f}  z {q[2]:.1f} mm\n"
-                          f"at {self.controller.settings.move_speed_mm_s:.0f} mm/s.\n\n"
-                          "Is the patient ready and the path clear? STOP (Esc / Space) halts the robot.",
-                          QMessageBox.Cancel, self)
-        self.confirm_button = box.addButton("Move now", QMessageBox.AcceptRole)
-        box.setDefaultButton(QMessageBox.Cancel)
-        box.finished.connect(self._on_confirm_finished)
-        self.confirm_box = box
-        box.open()  # window-modal but not blocking: the event loop (and STOP) keep running
+        self.confirm_box, self.confirm_button = self.ask(
+            QMessageBox.Warning, "Move the robot?",
+            f"The robot will move to the pre-contact pose\nx {q[0]:.1f}  y {q[1]:.1f}  z {q[2]:.1f} mm\n"
+            f"at {self.controller.settings.move_speed_mm_s:.0f} mm/s.\n\n"
+            "Is the patient ready and the path clear? STOP (Esc / Space) halts the robot.", "Move now", self._answered)
 
-    @Slot(int)
-    def _on_confirm_finished(self, _code: int) -> None:
-        box, self.confirm_box = self.confirm_box, None
-        if box is None:
-            return
-        confirmed = box.clickedButton() is self.confirm_button
-        box.deleteLater()
+    def _answered(self, confirmed: bool) -> None:
+        self.confirm_box = None
         if confirmed:
             self.start_move()
 
@@ -179,9 +138,7 @@ class ReviewPage(Page):
 
     @Slot(str)
     def _on_failed(self, message: str) -> None:
-        self.state_label.setText(f"Motion refused or failed: {message}")
-        self.controller.set_failed("review", message)
-        self.controller.error.emit("Motion failed", message)
+        self.report_failure("Motion failed", message, self.state_label, "Motion refused or failed")
 
     @Slot()
     def _on_cancelled(self) -> None:

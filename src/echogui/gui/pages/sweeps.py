@@ -41,15 +41,11 @@ class SweepsPage(Page):
         self._points_text = ThrottledText(self.points_label, hz=2.0)
         self.layout_.addStretch(1)
         self.plan = None
-        self._plan_runner = self.runner("plan")
-        self._plan_runner.finished.connect(self._on_planned)
-        self._plan_runner.failed.connect(self._on_plan_failed)
-        self._sweep_runner = self.runner("sweep")
-        self._sweep_runner.progress.connect(self._on_progress)
-        self._sweep_runner.data.connect(self._on_points)
-        self._sweep_runner.finished.connect(self._on_finished)
-        self._sweep_runner.failed.connect(self._on_failed)
-        self._sweep_runner.cancelled.connect(self._on_cancelled)
+        self._plan_runner = self.runner("plan", finished=self._on_planned, failed=self._on_plan_failed)
+        self._sweep_runner = self.runner("sweep",
+                                         progress=self._on_progress, data=self._on_points,
+                                         finished=self._on_finished, failed=self._on_failed,
+                                         cancelled=self._on_cancelled)
         for r in (self._plan_runner, self._sweep_runner):
             r.done.connect(self._refresh)
         self.plan_button.clicked.connect(self.start_plan)
@@ -203,9 +199,7 @@ class SweepsPage(Page):
     @Slot(str)
     def _on_failed(self, message: str) -> None:
         self.progress.hide()
-        self.progress_label.setText(f"Sweeps failed: {message}")
-        self.controller.set_failed("sweeps", message)
-        self.controller.error.emit("Sweeps failed", message)
+        self.report_failure("Sweeps failed", message, self.progress_label, "Sweeps failed")
 
     @Slot()
     def _on_cancelled(self) -> None:

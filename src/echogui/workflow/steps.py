@@ -1,4 +1,5 @@
-"""The wizard's steps and when each unlocks (pure logic: testable without widgets).
+"""The examination's steps and when each may be taken, from the data so far (never from the
+order they were clicked in): the wizard shows them, one per page.
 
 Connect → Calibrate → Sweeps → Marker (optional, evaluation mode) → Estimate → Review & move.
 """
@@ -6,6 +7,9 @@ Connect → Calibrate → Sweeps → Marker (optional, evaluation mode) → Esti
 from __future__ import annotations
 
 from enum import Enum
+
+from echogui.workflow.examination import Examination
+from echogui.workflow.settings import AppSettings
 
 
 class StepState(str, Enum):
@@ -26,12 +30,12 @@ TITLES = {
 }
 
 
-def step_states(c) -> dict[str, tuple[StepState, str]]:
-    """(state, why) for every step, from a SessionController-like object `c`."""
+def step_states(c: Examination, connected: bool, settings: AppSettings) -> dict[str, tuple[StepState, str]]:
+    """(state, why) for every step of examination `c`."""
     has_cal = c.calibration is not None
     has_cloud = c.raw_cloud is not None
     has_pose = c.pose is not None
-    evaluation = bool(c.settings.evaluation_mode) or c.offline
+    evaluation = bool(settings.evaluation_mode) or c.offline
     out: dict[str, tuple[StepState, str]] = {}
 
     def put(step, unlocked, done, why_locked, why_done=""):
@@ -44,10 +48,10 @@ def step_states(c) -> dict[str, tuple[StepState, str]]:
         else:
             out[step] = (StepState.READY, "")
 
-    put("connect", True, c.connected, "", "devices connected")
-    put("calibrate", c.connected or has_cal or bool(c.settings.last_calibration), has_cal,
+    put("connect", True, connected, "", "devices connected")
+    put("calibrate", connected or has_cal or bool(settings.last_calibration), has_cal,
         "connect the devices first (or open a session)", f"calibration: {c.calibration_source}")
-    put("sweeps", (c.connected and has_cal) or has_cloud, has_cloud,
+    put("sweeps", (connected and has_cal) or has_cloud, has_cloud,
         "needs connected devices and a calibration", "raw cloud captured")
     put("marker", has_cloud and evaluation, c.marker is not None or c.marker_skipped,
         "needs a raw cloud and evaluation mode" if not has_cloud else "evaluation mode is off (Settings)",

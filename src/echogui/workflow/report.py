@@ -1,0 +1,88 @@
+"""What the operator reads about a result, in words: the same lines on the app's pages and on
+`echogui exam`'s command line (plain text; a page adds its emphasis)."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+def number(v, digits: int) -> str:
+    """A value from a file, formatted, or '?' when it is missing or not a number."""
+    try:
+        return f"{float(v):.{digits}f}"
+    except (TypeError, ValueError):
+        return "?"
+
+
+def age_text(created_utc: str | None) -> str:
+    if not created_utc:
+        return "age unknown"
+    try:
+        t = dt.datetime.fromisoformat(str(created_utc).replace("Z", "+00:00"))
+    except ValueError:
+        return "age unknown"
+    if t.tzinfo is None:
+        t = t.replace(tzinfo=dt.timezone.utc)
+    s = max(0, int((dt.datetime.now(dt.timezone.utc) - t).total_seconds()))
+    if s < 3600:
+        return f"{s // 60} min old"
+    if s < 86400 * 2:
+        return f"{s // 3600} h {s % 3600 // 60} min old"
+    return f"{s // 86400} days old"
+
+
+def calibration_age_text(path: str | Path) -> str:
+    """How old the CALIBRATION.json at `path` is (by its `created_utc`)."""
+    try:
+        created = json.loads(Path(path).read_text()).get("created_utc")
+    except (OSError, ValueError, AttributeError):
+        created = None
+    return age_text(created)
+
+
+def method_text(pose: dict) -> str:
+    """How the point was found, in one line: the method, the best atlas, and whether the
+    shape model moved it (and if not, why). Empty for methods without atlases."""
+    info = pose.get("registration_info") or {}
+    method = pose.get("method") or ""
+    if not isinstance(info, dict) or "best_atlas" not in info:
+        return f"Method {method}" if method else ""
+    text = f"Method {method}: best atlas {info['best_atlas']}"
+    sm = info.get("shape_model")
+    if isinstance(sm, dict):
+        if sm.get("used"):
+            text += (f"; shape model fitted ({number(1000 * sm.get('rms_m', np.nan), 1)} mm off the scan), "
+                     f"point moved {number(1000 * sm.get('shift_m', np.nan), 1)} mm from the atlases'")
+        else:
+            text += f"; shape model not used: {sm.get('reason', '?')}"
+    return text
+
+
+def pose_rows(pose: dict, T_pre: np.ndarray | None) -> list[tuple[str, str]]:
+    """The pose in numbers, (what, value) a row, mm and degrees; `converged` is not among them."""
+    p = 1000.0 * np.asarray(pose["probe_point_m"], float)
+    n = np.asarray(pose["probe_normal"], float)
+    R = np.asarray(pose["probe_pose"], float)[:3, :3]
+    rv = np.rad2deg(Rotation.from_matrix(R).as_rotvec())
+    rpy = Rotation.from_matrix(R).as_euler("xyz", degrees=True)
+    tilt = np.rad2deg(np.arccos(np.clip(n[2] / (np.linalg.norm(n) or 1), -1, 1)))
+    rows = [
+        ("p_S (probe point)", f"x {p[0]:.1f}  y {p[1]:.1f}  z {p[2]:.1f} mm"),
+        ("n_S (outward normal)", f"({n[0]:.3f}, {n[1]:.3f}, {n[2]:.3f}) — {tilt:.1f}° from +z_B"),
+        ("probe orientation", f"rotvec ({rv[0]:.1f}, {rv[1]:.1f}, {rv[2]:.1f})°; roll/pitch/yaw "
+                              f"({rpy[0]:.1f}, {rpy[1]:.1f}, {rpy[2]:.1f})°"),
+    ]
+    if T_pre is not None:
+        q = 1000.0 * T_pre[:3, 3]
+        rows.append(("pre-contact TCP", f"x {q[0]:.1f}  y {q[1]:.1f}  z {q[2]:.1f} mm"))
+    how = method_text(pose)
+    if how:
+        rows.append(("method", how.removeprefix("Method ")))
+    rows.append(("template / scale / fitness",
+                 f"{pose.get('template')} / {number(pose.get('scale'), 2)} / {number(pose.get('fitness'), 3)}"))
+    return rows

@@ -1,0 +1,46 @@
+"""The words the operator reads about a result (the app's pages and `echogui exam` alike)."""
+
+import numpy as np
+
+from echogui.core.geometry import make_T
+from echogui.workflow.report import age_text, calibration_age_text, method_text, number, pose_rows
+
+
+def test_method_line_says_whether_the_shape_model_moved_the_point():
+    used = {"method": "ours", "registration_info": {"best_atlas": "male_heavy", "shape_model": {
+        "used": True, "rms_m": 0.0022, "shift_m": 0.0094}}}
+    assert method_text(used) == ("Method ours: best atlas male_heavy; shape model fitted (2.2 mm off the scan), "
+                                 "point moved 9.4 mm from the atlases'")
+    refused = {"method": "ours", "registration_info": {"best_atlas": "template:male", "shape_model": {
+        "used": False, "reason": "only 12 model/scan pairs within 8 mm"}}}
+    assert method_text(refused).endswith("shape model not used: only 12 model/scan pairs within 8 mm")
+    assert method_text({"method": "paper", "registration_info": {}}) == "Method paper"
+    assert method_text({"method": "multiatlas", "registration_info": {"best_atlas": "x"}}) == \
+        "Method multiatlas: best atlas x"
+    assert method_text({}) == ""
+
+
+def test_pose_rows_in_mm_and_degrees():
+    T = make_T(np.diag([1.0, -1.0, -1.0]), [0.05, 0.2, 0.3])
+    pose = {"probe_point_m": [0.05, 0.2, 0.3], "probe_normal": [0.0, 0.0, 1.0], "probe_pose": T.tolist(),
+            "template": "male", "scale": 1.0, "fitness": 0.93}
+    rows = dict(pose_rows(pose, T))
+    assert rows["p_S (probe point)"] == "x 50.0  y 200.0  z 300.0 mm"
+    assert rows["n_S (outward normal)"].endswith("0.0° from +z_B")
+    assert rows["template / scale / fitness"] == "male / 1.00 / 0.930"
+    assert "pre-contact TCP" in rows and "method" not in rows
+
+
+def test_numbers_and_ages_from_files_never_raise():
+    assert number(None, 2) == "?" and number("x", 1) == "?" and number(1, 2) == "1.00"
+    assert age_text(None) == age_text("not a date") == "age unknown"
+    assert age_text("2020-01-01T00:00:00Z").endswith("days old")
+
+
+def test_the_age_of_a_calibration_file(tmp_path):
+    f = tmp_path / "calibration.json"
+    f.write_text('{"created_utc": "2020-01-01T00:00:00Z"}')
+    assert calibration_age_text(f).endswith("days old")
+    f.write_text("not json")
+    assert calibration_age_text(f) == "age unknown"
+    assert calibration_age_text(tmp_path / "missing.json") == "age unknown"
