@@ -39,6 +39,18 @@ def _drain(lidar: Lidar) -> list:
         blocks.append(b)
 
 
+def _settle(lidar: Lidar, stop: threading.Event | None, seconds: float, poll_s: float) -> float:
+    """Dwell after a move, watching STOP and draining what the LiDAR sends meanwhile; returns
+    when the dwell ended (host monotonic s)."""
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        if is_stopped(stop):
+            raise AcquisitionAborted("stopped by the operator")
+        _drain(lidar)
+        time.sleep(poll_s)
+    return t_end
+
+
 def _check_poses_in_envelope(envelope: SafetyEnvelope, poses) -> None:
     bad = []
     for k, T in enumerate(poses):
@@ -151,12 +163,7 @@ def calibrate_capture(robot: Robot, lidar: Lidar, envelope: SafetyEnvelope, pose
             if not starts_at(motions[0], st):  # not where the plan expected it: plan from here
                 motions = plan_transfer(envelope, st.T_B_C, st.q, T, params)
             run_motions(robot, motions, stop, params, on_tick=lambda: _drain(lidar))
-            t_settle = time.monotonic() + params.settle_s
-            while time.monotonic() < t_settle:
-                if is_stopped(stop):
-                    raise AcquisitionAborted("stopped by the operator")
-                _drain(lidar)
-                time.sleep(0.01)
+            t_settle = _settle(lidar, stop, params.settle_s, 0.01)
             notify(progress, f"recording pose {k + 1}/{K}", (k + 0.5) / K)
             rec = _record_revolutions(robot, lidar, stop, params.revolutions_per_pose, t_settle,
                                       params.lidar_timeout_s)
@@ -345,12 +352,7 @@ def sweep_capture(robot: Robot, lidar: Lidar, envelope: SafetyEnvelope, paths: l
             st = robot.state()
             transfer, T_first, T_last = plan_sweep_start(envelope, st, path, params)
             run_motions(robot, transfer, stop, params, on_tick=lambda: _drain(lidar))
-            t_settle = time.monotonic() + params.sweep_settle_s
-            while time.monotonic() < t_settle:
-                if is_stopped(stop):
-                    raise AcquisitionAborted("stopped by the operator")
-                _drain(lidar)
-                time.sleep(0.005)
+            _settle(lidar, stop, params.sweep_settle_s, 0.005)
             _drain(lidar)  # what the LiDAR saw before the sweep is not part of it
             st = robot.state()
             try:
