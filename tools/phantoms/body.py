@@ -171,8 +171,11 @@ def _lower_arm(poser: _ArmPoser, torso_tree: cKDTree, z_bed: float) -> tuple[tup
     raise RuntimeError("cannot lower the forearm clear of the torso and hips")
 
 
-def build_body(assets: Assets, macro: Macro) -> Body:
-    all_dm, stack = blend(assets, macro)
+def build_body(assets: Assets, macro: Macro, extra_targets: tuple = (),
+               keep_joints: tuple = KEPT_JOINTS) -> Body:
+    """`extra_targets`: local targets [(name, weight)] on top of the macros (the population);
+    `keep_joints`: the joint cubes reported (the population also keeps `joint-head`)."""
+    all_dm, stack = blend(assets, macro, extra_targets)
     body_idx = assets.groups["body"]
     n = len(body_idx)
     if not np.array_equal(body_idx, np.arange(n)):
@@ -207,7 +210,7 @@ def build_body(assets: Assets, macro: Macro) -> Body:
         joints[f"joint-{lr}-elbow"], joints[f"joint-{lr}-hand"] = after["elbow"], after["hand"]
         pose.update({f"{side}_upper_arm_abduction_deg": upper[0], f"{side}_upper_arm_drop_deg": upper[1],
                      f"{side}_forearm_abduction_deg": fore[0], f"{side}_forearm_drop_deg": fore[1]})
-    joints = {k: joints[k] for k in KEPT_JOINTS}
+    joints = {k: joints[k] for k in keep_joints}
     shift = np.array([0.0, HEAD_TOP_Y_M - posed[:, 1].max(), -z_bed - BED_SINK_M])
     posed += shift
     wall += shift

@@ -218,10 +218,11 @@ def macro_target_stack(m: Macro) -> list[tuple[str, float]]:
     return [(name, w) for name, w in stack if w > 1e-9]
 
 
-def blend(assets: Assets, m: Macro) -> tuple[np.ndarray, list[tuple[str, float]]]:
-    """Base-mesh vertices (dm, all 19158 incl. helpers and joint cubes) with the macro targets."""
+def blend(assets: Assets, m: Macro, extra: tuple = ()) -> tuple[np.ndarray, list[tuple[str, float]]]:
+    """Base-mesh vertices (dm, all 19158 incl. helpers and joint cubes) with the macro targets,
+    then `extra` local targets [(relative name, weight)] (MakeHuman adds every target linearly)."""
     vertices = assets.base_vertices_dm
-    stack = macro_target_stack(m)
+    stack = macro_target_stack(m) + [(n, float(w)) for n, w in extra]
     for name, w in stack:
         idx, offsets = assets.target(name)
         np.add.at(vertices, idx, w * offsets)

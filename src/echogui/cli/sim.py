@@ -7,6 +7,8 @@ JSON ready line and runs until interrupted. See echogui.devices.sim.world.
 
 from __future__ import annotations
 
+from echogui.cli._patient import add_patient_arguments
+
 HELP = "run the simulated world (UR5e controller + RPLIDAR C1 on a pty) until interrupted"
 
 
@@ -18,10 +20,12 @@ def add_arguments(p):
                    help="symlink to create for the C1's pseudo-terminal (default: a temporary path)")
     p.add_argument("--robot-host", default="127.0.0.1", help="loopback address for the UR ports")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--patient-shift-m", type=float, nargs=2, default=(0.0, 0.0), metavar=("DX", "DY"))
-    p.add_argument("--patient-yaw-deg", type=float, default=0.0)
+    p.add_argument("--patient-shift-m", type=float, nargs=2, default=None, metavar=("DX", "DY"),
+                   help="patient lying off the bed marks, metres in {B} (default 0 0)")
+    p.add_argument("--patient-yaw-deg", type=float, default=None, help="default 0")
     p.add_argument("--exit-on-stdin-eof", action="store_true",
                    help="stop when stdin closes (a parent process that dies closes it)")
+    add_patient_arguments(p, sweeps=False)
 
 
 def run(args) -> int:

@@ -6,6 +6,8 @@ sweeps, CAPTURE.truth.ply) beside them. See echogui.devices.sim.capture.
 
 from __future__ import annotations
 
+from echogui.cli._patient import add_patient_arguments, patient_from_args
+
 HELP = "write a simulated calibration or sweep capture (contract .npz) with its ground truth"
 
 
@@ -15,19 +17,19 @@ def add_arguments(p):
     p.add_argument("--phantom", default=None,
                    help="shipped phantom name, 'standin' (built-in ellipsoid body) or 'none' "
                         "(empty bed); default: the world's default subject")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=None, help="sensor noise and plans (default 0; a --population trial's own)")
     p.add_argument("--standoff-m", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),
                    help="calibration: LiDAR-to-board distance range of the planned poses")
     p.add_argument("--poses", type=int, default=20, help="calibration: number of poses")
     p.add_argument("--revolutions", type=float, default=10.0, help="calibration: revolutions per pose")
-    p.add_argument("--speed-m-s", type=float, default=0.05, help="sweeps: TCP speed")
-    p.add_argument("--clearance-m", type=float, default=0.10,
-                   help="sweeps: probe tip above the highest expected chest skin (d_safe)")
-    p.add_argument("--tilts-deg", type=float, nargs=2, default=(12.0, -12.0), metavar=("T0", "T1"),
-                   help="sweeps: tool roll about the head axis of each sweep")
-    p.add_argument("--patient-shift-m", type=float, nargs=2, default=(0.0, 0.0), metavar=("DX", "DY"),
-                   help="patient lying off the bed marks, metres in {B}")
-    p.add_argument("--patient-yaw-deg", type=float, default=0.0)
+    p.add_argument("--speed-m-s", type=float, default=None, help="sweeps: TCP speed (default 0.05)")
+    p.add_argument("--clearance-m", type=float, default=None,
+                   help="sweeps: probe tip above the highest expected chest skin (d_safe, default 0.10)")
+    p.add_argument("--tilts-deg", type=float, nargs=2, default=None, metavar=("T0", "T1"),
+                   help="sweeps: tool roll about the head axis of each sweep (default 12 -12)")
+    p.add_argument("--patient-shift-m", type=float, nargs=2, default=None, metavar=("DX", "DY"),
+                   help="patient lying off the bed marks, metres in {B} (default 0 0)")
+    p.add_argument("--patient-yaw-deg", type=float, default=None, help="default 0")
     p.add_argument("--board-shift-m", type=float, nargs=2, default=(0.0, 0.0), metavar=("DX", "DY"),
                    help="true board position off where the plan expects it")
     p.add_argument("--board-tilt-deg", type=float, nargs=2, default=(0.0, 0.0), metavar=("RX", "RY"))
@@ -37,6 +39,7 @@ def add_arguments(p):
                    help="sigma of the robot's reported TCP position")
     p.add_argument("--no-noise", action="store_true",
                    help="ideal sensor: no range noise, jitter, outliers, dropouts or mixed pixels")
+    add_patient_arguments(p, sweeps=True)
 
 
 def _check(cond: bool, message: str) -> None:
@@ -60,12 +63,24 @@ def run(args) -> int:
     out = output_path(args.output)
     if not out.name.endswith(".npz"):
         raise InputError("the capture must be written to a .npz file", out)
+    from echogui.devices.sim.population import is_population_body
+
     names = available_phantoms()
     phantom = default_phantom_name() if args.phantom is None else args.phantom
-    if phantom == "none":
+    if phantom not in names and phantom != "none" and not is_population_body(phantom):
+        raise InputError(f"no phantom named {phantom!r} (known: {', '.join(names)}, none, "
+                         f"or a population body tune-00 ... test-09)")
+    patient, sweep, trial_seed = patient_from_args(args, phantom, sweeps=args.kind == "sweeps")
+    if patient is not None:
+        phantom = patient.body
+    elif phantom == "none":
         phantom = None
-    elif phantom not in names:
-        raise InputError(f"no phantom named {phantom!r} (known: {', '.join(names)}, none)")
+    seed = args.seed if args.seed is not None else (trial_seed if trial_seed is not None else 0)
+    args.speed_m_s = 0.05 if args.speed_m_s is None else args.speed_m_s
+    args.clearance_m = 0.10 if args.clearance_m is None else args.clearance_m
+    args.tilts_deg = (12.0, -12.0) if args.tilts_deg is None else args.tilts_deg
+    args.patient_shift_m = (0.0, 0.0) if args.patient_shift_m is None else args.patient_shift_m
+    args.patient_yaw_deg = 0.0 if args.patient_yaw_deg is None else args.patient_yaw_deg
     finite = [args.speed_m_s, args.clearance_m, args.patient_yaw_deg, args.latency_s, args.robot_noise_mm,
               args.revolutions, *args.tilts_deg, *args.patient_shift_m, *args.board_shift_m, *args.board_tilt_deg]
     _check(all(math.isfinite(v) for v in finite), "numeric options must be finite")
@@ -84,7 +99,7 @@ def run(args) -> int:
         model = replace(model, range_sigma_m=0.0, range_sigma_rel=0.0, angle_jitter_deg=0.0,
                         dropout_p=0.0, outlier_p=0.0, mixed_pixel_p=0.0)
     opts = cap.SimOptions(
-        phantom=phantom, seed=args.seed, model=model,
+        phantom=phantom, seed=seed, model=model, patient=patient, sweep=sweep,
         patient_shift_m=tuple(args.patient_shift_m), patient_yaw_deg=args.patient_yaw_deg,
         board_shift_m=tuple(args.board_shift_m), board_tilt_deg=tuple(args.board_tilt_deg),
         lidar_latency_s=args.latency_s, robot_noise_m=args.robot_noise_mm / 1000.0,
@@ -103,7 +118,8 @@ def run(args) -> int:
     n = len(arrays["angle_deg"])
     valid = int((arrays["range_m"] > 0).sum())
     json_path, _ = cap.truth_paths(out)
-    print(f"{args.kind}: {n} samples ({valid} returns) from phantom {phantom or 'none'}, seed {args.seed}, "
+    what = f"patient {patient.body} ({patient.posture.family})" if patient is not None else f"phantom {phantom or 'none'}"
+    print(f"{args.kind}: {n} samples ({valid} returns) from {what}, seed {seed}, "
           f"in {time.perf_counter() - t0:.2f} s -> {out} (+ {json_path.name}"
           f"{', ' + truth['surface_truth_ply'] if 'surface_truth_ply' in truth else ''})")
     return 0

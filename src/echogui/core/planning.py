@@ -205,7 +205,7 @@ def _unit(v) -> np.ndarray:
 def sweep_paths(chest, T_C_L: np.ndarray = NOMINAL_T_C_L, clearance_m: float = 0.10,
                 length_m: float | None = None, head_axis="+y", anterior_axis="+z",
                 lateral_offsets_m=(0.07, 0.10), tilts_deg=(12.0, -12.0), margin_m: float = 0.05,
-                speed_m_s: float = DEFAULT_SWEEP_SPEED_M_S) -> list[SweepPath]:
+                speed_m_s: float = DEFAULT_SWEEP_SPEED_M_S, end_shifts_m=None) -> list[SweepPath]:
     """The paper's two linear sweeps over the left chest.
 
     `chest` is a `ChestRegion` or a (3,) point in {B} (midline, middle of the chest, highest
@@ -216,7 +216,9 @@ def sweep_paths(chest, T_C_L: np.ndarray = NOMINAL_T_C_L, clearance_m: float = 0
     level `lateral_offsets_m[i]` to the patient's left of the midline, and the probe tip stays
     `clearance_m` above the highest expected skin (the tip is the tool's lowest point).
     The scan plane travels from `margin_m` below the lower ribs to `margin_m` beyond the
-    clavicles (the tip is offset from the scan plane by the mount, which is accounted for).
+    clavicles (the tip is offset from the scan plane by the mount, which is accounted for);
+    `end_shifts_m`, one (start, end) pair per sweep, moves those ends along the head axis
+    (+ towards the head), as an operator's hand-set sweeps start and stop.
     """
     if isinstance(chest, ChestRegion):
         center = np.asarray(chest.center_B, dtype=float)
@@ -232,11 +234,14 @@ def sweep_paths(chest, T_C_L: np.ndarray = NOMINAL_T_C_L, clearance_m: float = 0
         raise ValueError("head and anterior axes must be perpendicular")
     if len(lateral_offsets_m) != len(tilts_deg):
         raise ValueError("one lateral offset per tilt")
+    shifts = [(0.0, 0.0)] * len(tilts_deg) if end_shifts_m is None else [tuple(map(float, e)) for e in end_shifts_m]
+    if len(shifts) != len(tilts_deg) or any(len(e) != 2 for e in shifts):
+        raise ValueError("one (start, end) shift pair per sweep")
     left = np.cross(head, ant)
     R_C_L = T_C_L[:3, :3]
     t_C_L = T_C_L[:3, 3]
     paths = []
-    for offset, tilt in zip(lateral_offsets_m, tilts_deg):
+    for offset, tilt, (shift0, shift1) in zip(lateral_offsets_m, tilts_deg, shifts):
         # LiDAR orientation: x_L = +anterior (so -x_L, the sector centre, looks into the body),
         # z_L = head axis; then roll about the head axis. A positive roll turns -x_L toward
         # +left, i.e. the view reaches round the left flank.
@@ -254,8 +259,10 @@ def sweep_paths(chest, T_C_L: np.ndarray = NOMINAL_T_C_L, clearance_m: float = 0
         tip_lat = lidar_lat_at_target - lidar_off @ left
         # Along the head axis the scan plane sits at the LiDAR's position (z_L = head).
         plane_from_tip = lidar_off @ head
-        y_lo = -0.5 * length - margin_m - plane_from_tip
-        y_hi = 0.5 * length + margin_m - plane_from_tip
+        y_lo = -0.5 * length - margin_m - plane_from_tip + shift0
+        y_hi = 0.5 * length + margin_m - plane_from_tip + shift1
+        if y_hi - y_lo < 0.05:
+            raise ValueError(f"sweep shorter than 5 cm after the end shifts ({y_hi - y_lo:.3f} m)")
         base = center + ant * tip_h + left * tip_lat
         p0 = base + head * y_lo
         p1 = base + head * y_hi

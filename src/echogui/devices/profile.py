@@ -36,6 +36,9 @@ class DeviceProfile:
     lidar_link: str | None = None        # simulated: where to symlink the pty (None = temp path)
     patient_shift_m: tuple = (0.0, 0.0)
     patient_yaw_deg: float = 0.0
+    # simulated: a widened patient (devices.sim.patient.PatientSpec) for the world to hold;
+    # its placement wins over patient_shift_m / patient_yaw_deg unless those are set
+    patient: object = None
 
     def __post_init__(self):
         if self.kind not in ("simulated", "hardware"):
@@ -123,8 +126,11 @@ def start_world(profile: DeviceProfile = DeviceProfile(), timeout_s: float = 30.
     # ports are fixed, so parallel worlds - tests, a second app - need distinct addresses).
     host = profile.robot_host or os.environ.get("ECHOGUI_SIM_HOST") or "127.0.0.1"
     cmd = [sys.executable, "-m", "echogui.devices.sim", "--robot-host", host, "--seed", str(profile.seed),
-           "--exit-on-stdin-eof", "--patient-shift-m", *map(str, profile.patient_shift_m),
-           "--patient-yaw-deg", str(profile.patient_yaw_deg)]
+           "--exit-on-stdin-eof"]
+    if profile.patient is None or tuple(profile.patient_shift_m) != (0.0, 0.0) or profile.patient_yaw_deg != 0.0:
+        cmd += ["--patient-shift-m", *map(str, profile.patient_shift_m), "--patient-yaw-deg", str(profile.patient_yaw_deg)]
+    if profile.patient is not None:
+        cmd += ["--patient-json", json.dumps(profile.patient.to_json())]
     if profile.phantom:
         cmd += ["--phantom", profile.phantom]
     if profile.lidar_link:

@@ -60,6 +60,10 @@ class SimOptions:
     clearance_m: float = 0.10
     tilts_deg: tuple = (12.0, -12.0)
     lateral_offsets_m: tuple = (0.07, 0.10)
+    # a widened patient (devices/sim/patient.py) instead of `phantom` at the bed marks, and
+    # sweeps aimed by a SweepSpec (devices/sim/sweep_aim.py) instead of the four fields above
+    patient: object = None              # PatientSpec | None
+    sweep: object = None                # SweepSpec | None
 
 
 def _phantom(opts: SimOptions):
@@ -70,6 +74,36 @@ def _phantom(opts: SimOptions):
     from echogui.core.phantoms import load_phantom
 
     return load_phantom(opts.phantom)
+
+
+def _scene(opts: SimOptions, board_T_B: np.ndarray):
+    """(phantom or None, T_B_P, scene, realised patient or None) for the options."""
+    if opts.patient is None:
+        ph = _phantom(opts)
+        T_B_P = patient_placement(opts.layout, opts.patient_shift_m, opts.patient_yaw_deg)
+        scene = build_scene(ph, with_bed=True, with_board=True, board_T_B=board_T_B, patient_T_B=T_B_P,
+                            layout=opts.layout)
+        return ph, T_B_P, scene, None
+    from echogui.devices.sim.patient import realize
+
+    patient = realize(opts.patient, opts.layout)
+    scene = build_scene((patient.vertices, patient.faces), with_bed=True, with_board=True, board_T_B=board_T_B,
+                        patient_T_B=patient.T_B_P, layout=opts.layout, bed=patient.mattress,
+                        extra_meshes=patient.scene_meshes(opts.layout))
+    scene.motion = patient.motion(scene.index("body"))
+    return None, patient.T_B_P, scene, patient
+
+
+def _patient_truth(truth: dict, patient) -> dict:
+    """The truth of a widened patient: its PMI (by the rule, on the posed body) and its spec."""
+    body = patient.body
+    truth["phantom"] = body.name
+    truth["pmi_P"] = patient.pmi_m
+    truth["pmi_B"] = patient.pmi_B
+    truth["pmi_normal_B"] = patient.T_B_P[:3, :3] @ patient.pmi_normal
+    truth["is_template_source"] = bool(body.meta.get("is_template_source", False))
+    truth.update(patient.truth())
+    return truth
 
 
 def true_board_T_B(opts: SimOptions) -> np.ndarray:
@@ -113,11 +147,8 @@ def _reported(T: np.ndarray, opts: SimOptions, rng) -> np.ndarray:
 
 def simulate_calibration(opts: SimOptions = SimOptions()) -> tuple[dict, dict]:
     """-> (contract calibration capture arrays, truth dict)."""
-    ph = _phantom(opts)
-    T_B_P = patient_placement(opts.layout, opts.patient_shift_m, opts.patient_yaw_deg)
     board = true_board_T_B(opts)
-    scene = build_scene(ph, with_bed=True, with_board=True, board_T_B=board, patient_T_B=T_B_P,
-                        layout=opts.layout)
+    ph, T_B_P, scene, patient = _scene(opts, board)
     poses = planning.calibration_poses(opts.layout.board_T_B, n=opts.n_poses, standoff_m=opts.standoff_m,
                                        seed=opts.seed, board_size_m=opts.layout.board_size_m)
     record_s = opts.revolutions / opts.model.rotation_hz
@@ -142,6 +173,8 @@ def simulate_calibration(opts: SimOptions = SimOptions()) -> tuple[dict, dict]:
               "angle_deg": np.concatenate(ang), "range_m": np.concatenate(rr),
               "quality": np.concatenate(qq).astype(np.uint8)}
     truth = _truth_common(opts, "calibration", ph, T_B_P, board)
+    if patient is not None:
+        truth = _patient_truth(truth, patient)
     truth["tcp_poses_true"] = poses
     return arrays, truth
 
@@ -149,14 +182,18 @@ def simulate_calibration(opts: SimOptions = SimOptions()) -> tuple[dict, dict]:
 def simulate_sweeps(opts: SimOptions = SimOptions()) -> tuple[dict, dict]:
     """-> (contract sweep capture arrays, truth dict). The truth dict carries the noise-free
     front-surface points under the key `surface_points_B` (not written to JSON)."""
-    ph = _phantom(opts)
-    T_B_P = patient_placement(opts.layout, opts.patient_shift_m, opts.patient_yaw_deg)
     board = true_board_T_B(opts)
-    scene = build_scene(ph, with_bed=True, with_board=True, board_T_B=board, patient_T_B=T_B_P,
-                        layout=opts.layout)
-    paths = planning.sweep_paths(planning.chest_region(opts.layout), planning.NOMINAL_T_C_L,
-                                 clearance_m=opts.clearance_m, tilts_deg=opts.tilts_deg,
-                                 lateral_offsets_m=opts.lateral_offsets_m, speed_m_s=opts.speed_m_s)
+    ph, T_B_P, scene, patient = _scene(opts, board)
+    if opts.sweep is None:
+        paths = planning.sweep_paths(planning.chest_region(opts.layout), planning.NOMINAL_T_C_L,
+                                     clearance_m=opts.clearance_m, tilts_deg=opts.tilts_deg,
+                                     lateral_offsets_m=opts.lateral_offsets_m, speed_m_s=opts.speed_m_s)
+    else:
+        from echogui.devices.sim.sweep_aim import sweep_paths_for
+
+        if opts.sweep.aim == "patient" and patient is None:
+            raise ValueError("sweeps aimed at the patient need a patient spec")
+        paths = sweep_paths_for(opts.sweep, opts.layout, None if patient is None else patient.landmarks_m, T_B_P)
     steps = []
     for i, p in enumerate(paths):
         if i:
@@ -188,10 +225,14 @@ def simulate_sweeps(opts: SimOptions = SimOptions()) -> tuple[dict, dict]:
               "range_m": np.concatenate(rr), "quality": np.concatenate(qq).astype(np.uint8),
               "sweep_index": np.concatenate(si)}
     truth = _truth_common(opts, "sweeps", ph, T_B_P, board)
+    if patient is not None:
+        truth = _patient_truth(truth, patient)
+    if opts.sweep is not None:
+        truth["sweep_spec"] = opts.sweep.to_json()
     truth["sweep_paths"] = [{"T_start": p.T_start, "T_end": p.T_end, "speed_m_s": p.speed_m_s,
                              "tilt_deg": p.tilt_deg, "lateral_offset_m": p.lateral_offset_m} for p in paths]
     truth["sweep_windows_s"] = [list(traj.segment(i)[:2]) for i in range(len(paths))]
-    if ph is not None:
+    if ph is not None or patient is not None:
         truth["surface_points_B"] = front_surface_points(scene, opts.layout, T_B_P, seed=opts.seed)
     return arrays, truth
 

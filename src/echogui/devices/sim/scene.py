@@ -58,12 +58,16 @@ class Scene:
         lut_size = max(ids) + 1 if ids else 1
         self._lut = np.full(lut_size, MISS, dtype=np.int32)
         self._lut[np.array(ids, dtype=np.int64)] = np.arange(len(ids), dtype=np.int32)
+        # A moving surface (devices/sim/breathing.BreathingMotion): hits on it are moved to
+        # where it is at each ray's time, when `cast` is given times.
+        self.motion = None
 
     def index(self, name: str) -> int:
         return self.names.index(name)
 
-    def cast(self, origins: np.ndarray, directions: np.ndarray) -> Hits:
-        """Rays from (N,3) origins along (N,3) directions (normalised here)."""
+    def cast(self, origins: np.ndarray, directions: np.ndarray, times_s: np.ndarray | None = None) -> Hits:
+        """Rays from (N,3) origins along (N,3) directions (normalised here); `times_s` (N,) or
+        a scalar: the rays' times, for a scene with a moving surface (`motion`)."""
         o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
         d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
         d = d / np.linalg.norm(d, axis=1, keepdims=True)
@@ -76,6 +80,9 @@ class Scene:
         geom[hit] = self._lut[gid[hit]]
         n = out["primitive_normals"].numpy().astype(np.float64)
         cos_i = np.where(hit, np.abs(np.einsum("ij,ij->i", n, d)), 0.0)
+        if self.motion is not None and times_s is not None:
+            prim = np.where(hit, out["primitive_ids"].numpy(), 0).astype(np.int64)
+            t = self.motion.correct(times_s, t, geom, prim, out["primitive_uvs"].numpy().astype(np.float64), n, d)
         return Hits(np.where(hit, t, np.inf), geom, np.clip(cos_i, 0.0, 1.0))
 
 
@@ -203,7 +210,8 @@ def _vf(obj) -> tuple[np.ndarray, np.ndarray]:
 
 def build_scene(phantom=None, with_bed: bool = True, with_board: bool = False,
                 board_T_B: np.ndarray | None = None, patient_T_B: np.ndarray | None = None,
-                layout: WorkcellLayout = DEFAULT_LAYOUT, with_room: bool = True) -> Scene:
+                layout: WorkcellLayout = DEFAULT_LAYOUT, with_room: bool = True,
+                bed=None, extra_meshes=()) -> Scene:
     """The work cell in {B}.
 
     `phantom`: None (no body), a name for `core.phantoms.load_phantom` ('standin' is the
@@ -211,7 +219,9 @@ def build_scene(phantom=None, with_bed: bool = True, with_board: bool = False,
     `patient_T_B` places {P} in {B} (maps {P} into {B}; default: the layout's bed frame, i.e.
     the patient lies where the bed marks say). `board_T_B` is the board's pose (default: the
     layout's). The bed and board come from `core.phantoms.load_bed/load_board` when those
-    are installed, otherwise from boxes of the layout's sizes.
+    are installed, otherwise from boxes of the layout's sizes. `bed` (vertices, faces in the
+    bed frame) replaces the mattress (a soft one, devices/sim/bedding.py); `extra_meshes`
+    (`Mesh`es in {B}: pillow, arm boards) are added after the body.
     """
     meshes: list[Mesh] = []
     if phantom is not None:
@@ -220,8 +230,9 @@ def build_scene(phantom=None, with_bed: bool = True, with_board: bool = False,
         v, f = _vf(phantom)
         T = layout.T_B_bed if patient_T_B is None else np.asarray(patient_T_B, dtype=float)
         meshes.append(Mesh("body", transform_points(T, v), f))
+    meshes += list(extra_meshes)
     if with_bed:
-        bed = _try_library("load_bed")
+        bed = _try_library("load_bed") if bed is None else bed
         if bed is not None:
             v, f = _vf(bed)
         else:

@@ -134,9 +134,10 @@ class C1Sensor:
 
     # ---------------------------------------------------------------- ranging
 
-    def measure(self, T_B_L: np.ndarray, angle_deg: np.ndarray):
+    def measure(self, T_B_L: np.ndarray, angle_deg: np.ndarray, t: np.ndarray | None = None):
         """(range_m (N,) float64, quality (N,) uint8) for beams from LiDAR poses T_B_L (N,4,4)
-        (or one (4,4) for all) at reported angles angle_deg (N,)."""
+        (or one (4,4) for all) at reported angles angle_deg (N,); `t` (N,): the emission
+        times, which a scene with a moving (breathing) body needs."""
         m = self.model
         ang = np.asarray(angle_deg, dtype=float).reshape(-1)
         n = ang.size
@@ -165,8 +166,9 @@ class C1Sensor:
             d_L = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], axis=1)
             return np.einsum("nij,nj->ni", R, d_L)
 
+        times = None if t is None else np.tile(np.asarray(t, dtype=float).reshape(-1), 3)
         hits = self.scene.cast(np.concatenate([o, o, o]),
-                               np.concatenate([dirs(fire), dirs(fire - half), dirs(fire + half)]))
+                               np.concatenate([dirs(fire), dirs(fire - half), dirs(fire + half)]), times)
         r_c = hits.distance_m[:n]
         r_a = hits.distance_m[n:2 * n]
         r_b = hits.distance_m[2 * n:]
@@ -198,5 +200,5 @@ class C1Sensor:
         """Samples in [t0, t1) with the LiDAR pose at each sample time from `T_B_L_at(t)`
         (-> (N,4,4)): (t, angle_deg, range_m, quality, start_flag)."""
         t, angle, start = self.sample_times(t0, t1)
-        r, q = self.measure(T_B_L_at(t), angle) if t.size else (np.zeros(0), np.zeros(0, np.uint8))
+        r, q = self.measure(T_B_L_at(t), angle, t) if t.size else (np.zeros(0), np.zeros(0, np.uint8))
         return t, angle, r, q, start

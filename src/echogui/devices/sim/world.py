@@ -53,20 +53,38 @@ class WorldConfig:
     T_C_L_true: np.ndarray = field(default_factory=lambda: mount.TRUE_T_C_L.copy())
     patient_shift_m: tuple = (0.0, 0.0)
     patient_yaw_deg: float = 0.0
+    patient: object = None              # a devices.sim.patient.PatientSpec: a widened patient
+                                        # (then `phantom` and the shift/yaw above are ignored)
 
 
 class World:
     def __init__(self, config: WorldConfig):
         self.config = config
-        names = available_phantoms()
-        name = default_phantom_name() if config.phantom is None else config.phantom
-        if name != "none" and name not in names:
-            raise InputError(f"no phantom named {name!r} (known: {', '.join(names)}, none)")
-        self.phantom = None if name == "none" else name
-        self.T_B_P = patient_placement(config.layout, config.patient_shift_m, config.patient_yaw_deg)
-        self.scene = build_scene(self.phantom, with_bed=True, with_board=True,
-                                 board_T_B=config.layout.board_T_B, patient_T_B=self.T_B_P,
-                                 layout=config.layout)
+        self.patient = None
+        if config.patient is not None:
+            from echogui.devices.sim.patient import realize
+
+            try:
+                self.patient = realize(config.patient, config.layout)
+            except ValueError as exc:   # a spec whose ground truth would be doubtful
+                raise InputError(f"the patient spec cannot be realised: {exc}") from None
+            self.phantom = self.patient.body.name
+            self.T_B_P = self.patient.T_B_P
+            self.scene = build_scene((self.patient.vertices, self.patient.faces), with_bed=True, with_board=True,
+                                     board_T_B=config.layout.board_T_B, patient_T_B=self.T_B_P,
+                                     layout=config.layout, bed=self.patient.mattress,
+                                     extra_meshes=self.patient.scene_meshes(config.layout))
+            self.scene.motion = self.patient.motion(self.scene.index("body"))
+        else:
+            names = available_phantoms()
+            name = default_phantom_name() if config.phantom is None else config.phantom
+            if name != "none" and name not in names:
+                raise InputError(f"no phantom named {name!r} (known: {', '.join(names)}, none)")
+            self.phantom = None if name == "none" else name
+            self.T_B_P = patient_placement(config.layout, config.patient_shift_m, config.patient_yaw_deg)
+            self.scene = build_scene(self.phantom, with_bed=True, with_board=True,
+                                     board_T_B=config.layout.board_T_B, patient_T_B=self.T_B_P,
+                                     layout=config.layout)
         self.sensor = C1Sensor(self.scene, config.model, seed=config.seed)
         self._lock = threading.Lock()  # the emulator may call from more than one thread
         self._tmpdir = None
@@ -84,7 +102,7 @@ class World:
             if t.size == 0:
                 return angle, np.zeros(0), np.zeros(0, np.uint8), start
             T_B_C = self._tcp_poses(t)
-            r, q = self.sensor.measure(T_B_C @ self.config.T_C_L_true, angle)
+            r, q = self.sensor.measure(T_B_C @ self.config.T_C_L_true, angle, t)
         return angle, r, q, start
 
     def _tcp_poses(self, t: np.ndarray) -> np.ndarray:
@@ -125,6 +143,9 @@ class World:
             "board_T_B": self.config.layout.board_T_B, "layout": self.config.layout.to_json(),
             "phantom": self.phantom, "seed": self.config.seed, "patient_T_B": self.T_B_P,
             "T_C_L_nominal": planning.NOMINAL_T_C_L, "pid": os.getpid(),
+            **({} if self.patient is None else {
+                "patient_spec": self.patient.spec.to_json(), "posture_family": self.patient.spec.posture.family,
+                "pmi_B": self.patient.pmi_B, "pmi_normal_B": self.T_B_P[:3, :3] @ self.patient.pmi_normal}),
         }
 
     def stop(self) -> None:
@@ -201,9 +222,15 @@ def run(args) -> int:
     """Start, print the ready line, serve until a signal; raises InputError on bad options."""
     if not args.robot_host.startswith("127."):
         raise InputError(f"--robot-host must be a loopback address (127.x.y.z), got {args.robot_host!r}")
-    world = World(WorldConfig(phantom=args.phantom, seed=args.seed, lidar_link=args.lidar_link,
-                              robot_host=args.robot_host, patient_shift_m=tuple(args.patient_shift_m),
-                              patient_yaw_deg=args.patient_yaw_deg))
+    from echogui.cli._patient import patient_from_args
+
+    phantom = args.phantom
+    patient, _, _ = patient_from_args(args, phantom, sweeps=False)
+    shift = (0.0, 0.0) if args.patient_shift_m is None else tuple(args.patient_shift_m)
+    world = World(WorldConfig(phantom=phantom, seed=args.seed, lidar_link=args.lidar_link,
+                              robot_host=args.robot_host, patient_shift_m=shift,
+                              patient_yaw_deg=0.0 if args.patient_yaw_deg is None else args.patient_yaw_deg,
+                              patient=patient))
     done = threading.Event()
     previous = {}
 
