@@ -49,6 +49,13 @@ Figures (2026-12-16, 11 phantoms x 3 trials, `--methods paper,ours,multiatlas,te
 
     .venv/bin/python benchmarks/accuracy.py [--trials 3] [--out DIR] [--phantoms a,b] [--no-surface]
                                             [--methods paper,ours,multiatlas,template,atlas] [--trial-set N]
+    .venv/bin/python benchmarks/accuracy.py --population tune [--trials 8] [--subjects 0,1]
+                                            [--posture-families a,b | --exclude-posture-families c]
+
+`--population tune|validate|test` runs the widened-population protocol instead
+(benchmarks/population_trials.py: the family's bodies, K seeded trials each, every method on
+the same trials, a table per posture family); `validate` and `test` stay unseen until the
+method is frozen.
 
 Writes DIR/TRIALS_<method>.csv (contract format, for `echogui
 evaluate-trials`) and DIR/accuracy.json, and prints one table.
@@ -155,7 +162,8 @@ def surface_table(names, n_configs=5):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--trials", type=int, default=3)
+    ap.add_argument("--trials", type=int, default=None, dest="trials_given",
+                    help="trials per subject (default 3; 8 with --population)")
     ap.add_argument("--out", default="benchmarks/out/accuracy")
     ap.add_argument("--phantoms", default="")
     ap.add_argument("--methods", default="paper,ours",
@@ -165,9 +173,25 @@ def main(argv=None):
     ap.add_argument("--no-surface", action="store_true")
     ap.add_argument("--trial-set", type=int, default=0,
                     help="0: the trials the settings were chosen on; N > 0: fresh seeds, placements and noise")
+    ap.add_argument("--population", choices=("tune", "validate", "test"), default=None,
+                    help="the widened-population protocol on this family (benchmarks/population_trials.py)")
+    ap.add_argument("--subjects", default="", help="--population: only these subject indices (comma-separated)")
+    ap.add_argument("--posture-families", default="", help="--population: only these posture families")
+    ap.add_argument("--exclude-posture-families", default="", help="--population: leave these posture families out")
     args = ap.parse_args(argv)
+    args.trials = 3 if args.trials_given is None else args.trials_given
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.population:
+        from population_trials import _families, run_population
+
+        families = _families(args.posture_families, args.exclude_posture_families)
+        subjects = [int(x) for x in args.subjects.split(",")] if args.subjects else None
+        templates = {k: load_template(k) for k in ("male", "female")}
+        run_population(args.population, 8 if args.trials_given is None else args.trials, args.methods.split(","),
+                       templates, out, families, subjects)
+        print(f"\n-> {out}/population_{args.population}*.csv|json, TRIALS_{args.population}_*.csv", file=sys.stderr)
+        return 0
     phantoms = [p for p in (args.phantoms.split(",") if args.phantoms else list_phantoms())
                 if not load_phantom(p).is_template_source]
     methods = args.methods.split(",")

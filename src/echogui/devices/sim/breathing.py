@@ -10,12 +10,13 @@ its amplitude is A * w at the PMI.
 
 The ray caster does not rebuild the mesh for each sample. It casts on the static mesh and
 moves each body hit to the displaced surface to first order: the hit's triangle, translated by
-the displacement d at the hit (barycentric w), meets the ray at r + (n.d) / (n.dir). Measured
-against a re-cast of the displaced mesh (tests/devices/sim/test_breathing.py): within 0.05 mm
-on the chest away from the silhouette, where the field is smooth (its gradient is < 0.1 / cm);
-at the silhouette a grazing ray can differ by up to the displacement itself (a few mm) on the
-few rays that graze. Cost: a few array operations on the hits, against ~10 ms per rebuild
-of the body's BVH every few tens of ms (the 2 x 9 s of a capture would need hundreds).
+the displacement d at the hit (barycentric w), meets the ray at r + (n.d) / (n.dir). That is
+exact where the weight is uniform over the triangle. Against a re-cast of the displaced mesh
+(benchmarks/breathing.py, 10 mm breathing at the top of a breath, 20,000 rays over the
+chest): median 0.000 mm, p95 0.19 mm, p99 1.1 mm; 0.7 % of the body hits beyond 2 mm, at
+grazing incidence or where the raised surface hides another part. Cost: 53 ms instead of 34
+ms for a 90,000-ray cast; re-building the body's BVH costs ~14 ms each time, i.e. seconds for
+a capture re-built every few tens of ms.
 """
 
 from __future__ import annotations
@@ -76,7 +77,8 @@ def breathing_weights(v: np.ndarray, still: np.ndarray, levels: dict, abdominal_
     np.maximum.at(top, bins[body] - lo, z[body])
     front = np.maximum(top[bins - lo], 0.05)
     h = _smoothstep(z / front, 0.25, 0.85)
-    return np.clip(g * h * (1.0 - np.clip(still, 0.0, 1.0)), 0.0, 1.0)
+    # arms, shoulders, neck: still once they are a third theirs (a smooth taper at the armpit)
+    return np.clip(g * h * (1.0 - _smoothstep(still, 0.05, 0.35)), 0.0, 1.0)
 
 
 class BreathingMotion:
