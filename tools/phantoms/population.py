@@ -130,7 +130,8 @@ def draw_body(family: str, index: int, muscle: float, weight: float, attempt: in
 
 # --- run-time skinning weights -------------------------------------------------------------
 # What devices/sim/posture.py needs to re-pose any shipped or population body from its lowered
-# pose: per-vertex weights of the arm segments (as body.py uses them) and of the neck chain.
+# pose: per-vertex weights of the arm segments (as body.py uses them; the hand, a part of the
+# forearm's, bends at the wrist) and of the neck chain.
 NECK_BONES = ("neck01", "neck02", "neck03")
 WEIGHT_QUANTUM = 1.0 / 255.0     # stored as uint8
 
@@ -163,6 +164,7 @@ def rig_weights(assets: Assets, n: int) -> dict[str, np.ndarray]:
         ch[f"upper_{lr}"] = _bone_weights(assets, n, UPPER_ARM, side) / safe
         ch[f"forearm_{lr}"] = _bone_weights(assets, n, FOREARM, side) / safe
         ch[f"shoulder_{lr}"] = _bone_weights(assets, n, SHOULDER_BLEND, side) / safe
+        ch[f"hand_{lr}"] = _bone_weights(assets, n, FOREARM[2:], side) / safe   # wrist and hand: part of forearm_
     for bone in NECK_BONES:
         ch[bone] = _bone_weights(assets, n, (bone,), "") / safe
     ch["head"] = _bone_weights(assets, n, tuple(head_bones(rig)), "") / safe

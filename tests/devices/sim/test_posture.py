@@ -100,6 +100,9 @@ def test_a_hand_rests_on_the_abdomen_below_the_xiphoid(body, rig):
     assert over.mean() > 0.3                                   # it lies over the body
     gap = p[over, 2] - skin[over]
     assert -0.003 < gap.min() < 0.005                         # touching, not inside
+    # the hand lies on the skin (the wrist bends, the palm faces down), it does not stand up
+    hand = rig.weights["hand_r"][fore] > 0.5
+    assert (gap[hand[over]]).max() < 0.07 and 0.0 < a["forearm_rise_deg"] <= 32.0
 
 
 def test_arm_pose_validation():

@@ -45,7 +45,8 @@ class Rig:
     """Skinning weights of MakeHuman's default rig, per hm08 body vertex, in [0, 1]."""
 
     faces: np.ndarray                 # (F, 3) int64, the hm08 body triangulation
-    weights: dict[str, np.ndarray]    # upper_l/r, forearm_l/r, shoulder_l/r, neck01..03, head
+    weights: dict[str, np.ndarray]    # upper_l/r, forearm_l/r (incl. the hand), hand_l/r (wrist
+                                      # and hand, part of forearm), shoulder_l/r, neck01..03, head
     neck_chain_fractions: np.ndarray  # heads of neck02, neck03 on joint-neck -> joint-head
 
     def arm(self, side: str) -> np.ndarray:

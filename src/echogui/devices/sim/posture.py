@@ -12,8 +12,10 @@ A hand on the bed keeps the arm's contact with the mattress: abduction and elbow
 the segments about vertical axes (through the shoulder, then the elbow), which leaves every
 arm vertex at its height. A hand on the abdomen lifts the elbow a little and lays the forearm
 on the abdomen: its direction points at a wrist target below the xiphoid, and it is lowered
-until it rests 1 mm above the skin under it (the skin found by casting rays down on the rest
-of the body, which includes an arm already lying there). Every pose keeps the arm
+until it rests on the skin (within 5 mm, never inside the rest of the body - which includes an
+arm already lying there - by a ray-parity test), the wrist on the abdomen, rising at most 32
+deg from the elbow; the forearm turns about its axis so the palm faces down and the wrist bends
+so the hand lies on the skin. Every pose keeps the arm
 ARM_CLEARANCE_M from the torso where it is not meant to touch (body.py's rule) and a forearm
 on the abdomen off the PMI region; a pose that cannot is reported, never silently drawn.
 """
@@ -30,8 +32,13 @@ from echogui.devices.sim.population import Rig
 
 ARM_CLEARANCE_M = 0.015      # body.py: smallest gap between an arm and the torso
 ARMPIT_SKIP_M = 0.12         # near the shoulder the arm always touches the chest wall
-FOREARM_REST_GAP_M = 0.001   # a forearm on the abdomen rests this far above the skin
-PMI_KEEP_OUT_M = (0.06, 0.025)  # no forearm within this |x| of the PMI above (PMI y - this y)
+FOREARM_REST_GAP_M = 0.005   # a forearm on the abdomen comes at least this close to the skin
+FOREARM_REST_MARGIN_DEG = 0.3  # and is lifted this much above the tilt where it would enter it
+MAX_FOREARM_RISE_DEG = 32.0  # from the elbow up onto the abdomen
+MAX_WRIST_ABOVE_SKIN_M = 0.06  # the wrist rests on the abdomen, not in the air above it
+MAX_ELBOW_LIFT_DEG = 42.0    # the lowered upper arm slopes ~28 deg down to the bed: up to ~14 deg above level (heavy bodies)
+MAX_ELBOW_FLEXION_DEG = 140.0
+PMI_KEEP_OUT_M = (0.07, 0.035)  # no forearm within this |x| of the PMI above (PMI y - this y)
 HANDS = ("bed", "abdomen")
 FOREARM_TURNS = ("head", "body")
 
@@ -127,6 +134,7 @@ class _Arm:
         self.wu = rig.weights[f"upper_{side}"]
         self.wf = rig.weights[f"forearm_{side}"]
         self.wh = rig.weights[f"shoulder_{side}"]
+        self.wk = rig.weights[f"hand_{side}"]          # the part of wf beyond the wrist
         self.idx = np.flatnonzero(self.wu + self.wf + self.wh > 1e-6)
         self.upper_idx = np.flatnonzero(self.wu > 0.5)
         self.fore_idx = np.flatnonzero(self.wf > 0.5)
@@ -142,18 +150,28 @@ class _Arm:
     def elbow(self, r_u: Rotation) -> np.ndarray:
         return self.sh + r_u.apply(self.el - self.sh)
 
-    def apply(self, v: np.ndarray, r_u: Rotation, r_e: Rotation, idx: np.ndarray | None = None) -> np.ndarray:
+    def apply(self, v: np.ndarray, r_u: Rotation, r_e: Rotation, idx: np.ndarray | None = None,
+              r_w: Rotation | None = None) -> np.ndarray:
         """Posed positions of vertices idx (default: every vertex the arm moves) of v; r_e turns
-        the forearm about the moved elbow after it has followed the upper arm."""
+        the forearm about the moved elbow after it has followed the upper arm, r_w (optional)
+        then bends the hand about the moved wrist."""
         idx = self.idx if idx is None else idx
-        el_new = self.elbow(r_u)
+        # matrices rather than Rotation.apply: this runs thousands of times in a pose search
+        Ru, Rf = r_u.as_matrix(), (r_e * r_u).as_matrix()
+        Rh = Rotation.from_rotvec(0.5 * r_u.as_rotvec()).as_matrix()
+        el_new = self.sh + Ru @ (self.el - self.sh)
         p = v[idx]
         wu, wf, wh = self.wu[idx, None], self.wf[idx, None], self.wh[idx, None]
-        r_half = Rotation.from_rotvec(0.5 * r_u.as_rotvec())
-        p_u = self.sh + r_u.apply(p - self.sh)
-        p_f = el_new + (r_e * r_u).apply(p - self.el)
-        p_h = self.sh + r_half.apply(p - self.sh)
-        return (1.0 - wu - wf - wh) * p + wu * p_u + wf * p_f + wh * p_h
+        p_u = self.sh + (p - self.sh) @ Ru.T
+        p_f = el_new + (p - self.el) @ Rf.T
+        p_h = self.sh + (p - self.sh) @ Rh.T
+        out = (1.0 - wu - wf - wh) * p + wu * p_u + wf * p_f + wh * p_h
+        if r_w is not None:
+            wk = self.wk[idx, None]
+            wrist = el_new + Rf @ (self.ha - self.el)
+            p_k = wrist + (p - self.ha) @ (r_w.as_matrix() @ Rf).T
+            out += wk * (p_k - p_f)
+        return out
 
     def joints_after(self, r_u: Rotation, r_e: Rotation) -> dict[str, np.ndarray]:
         el_new = self.elbow(r_u)
@@ -181,6 +199,20 @@ class _Surface:
         t = self._scene.cast_rays(self._o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
         return np.where(np.isfinite(t), self.top - t, np.nan)
 
+    def inside(self, p: np.ndarray) -> np.ndarray:
+        """Points inside the body: an odd number of skin crossings straight up. (The arm's own
+        faces are left out, so the mesh is open at that shoulder; rays up from the abdomen and
+        the flank never pass there.) Unlike a height map, a point under a bulging flank is out."""
+        rays = np.zeros((len(p), 6), np.float32)
+        rays[:, :3] = p
+        rays[:, 5] = 1.0
+        n = self._scene.count_intersections(self._o3d.core.Tensor(rays)).numpy()
+        return n % 2 == 1
+
+    def distance(self, p: np.ndarray) -> np.ndarray:
+        q = self._o3d.core.Tensor(np.asarray(p, np.float32))
+        return self._scene.compute_distance(q).numpy().astype(np.float64)
+
 
 def _torso_tree(v: np.ndarray, rig: Rig) -> cKDTree:
     torso = rig.arms + rig.weights["shoulder_l"] + rig.weights["shoulder_r"] < 0.02
@@ -191,6 +223,48 @@ def _clearance(arm: _Arm, posed: np.ndarray, tree: cKDTree, include_forearm: boo
     far = arm.upper_idx[np.linalg.norm(posed[arm.upper_idx] - arm.sh, axis=1) > ARMPIT_SKIP_M]
     idx = np.concatenate([far, arm.fore_idx]) if include_forearm else far
     return float(tree.query(posed[idx])[0].min()) if len(idx) else np.inf
+
+
+def _palm_down(arm: _Arm, v, r_u, f_dir, r_aim: Rotation) -> Rotation:
+    """r_aim followed by the turn of the forearm about its own axis (pronation/supination,
+    within +-90 deg) that faces the palm most nearly up or down: a hand laid on the abdomen
+    lies flat on it. The palm's normal is the hand's least-spread direction."""
+    hand = np.flatnonzero(arm.wk > 0.5)
+    p = arm.apply(v, r_u, r_aim, hand)
+    n = np.linalg.svd(p - p.mean(axis=0), full_matrices=False)[2][2]
+    k = f_dir / np.linalg.norm(f_dir)
+    deg = np.arange(-90.0, 90.1, 5.0)
+    th = np.radians(deg)
+    # z of the normal turned by each angle about k (Rodrigues)
+    nz = n[2] * np.cos(th) + np.cross(k, n)[2] * np.sin(th) + k[2] * (k @ n) * (1.0 - np.cos(th))
+    best = float(deg[int(np.argmax(np.abs(nz)))])
+    return Rotation.from_rotvec(k * np.radians(best)) * r_aim
+
+
+def _bend_wrist(arm: _Arm, v, r_u, r_e, f_dir, rise_deg: float, surface: _Surface) -> Rotation:
+    """The wrist flexion that lays the hand along the skin: the most downward bend between
+    flat (hand horizontal) and none that keeps the hand out of the body."""
+    hand = np.flatnonzero(arm.wk > 0.5)
+    axis_dir = f_dir
+
+    def bend(deg):
+        return _lift(axis_dir, deg)
+
+    def enters(deg):
+        return bool(surface.inside(arm.apply(v, r_u, r_e, hand, r_w=bend(deg))).any())
+
+    lo, hi = -max(rise_deg, 0.0) - 10.0, 0.0
+    if enters(hi):
+        return Rotation.identity()
+    if not enters(lo):
+        return bend(lo)
+    for _ in range(10):
+        mid = 0.5 * (lo + hi)
+        if enters(mid):
+            lo = mid
+        else:
+            hi = mid
+    return bend(hi + FOREARM_REST_MARGIN_DEG)
 
 
 def _covers_pmi(p: np.ndarray, pmi_xy: np.ndarray, slack_m: float = 0.0) -> bool:
@@ -279,14 +353,14 @@ def _pose_abdomen_arm(v, faces, arm: _Arm, pose: ArmPose, rig: Rig, joints: dict
         if not np.isfinite(target_z):
             continue
         for a in np.arange(max(pose.abduction_deg, a0), 46.0, 4.0):
-            for lift in np.arange(0.0, 37.0, 6.0):
+            for lift in np.arange(0.0, MAX_ELBOW_LIFT_DEG + 0.1, 6.0):
                 r_z = _rz(arm.sign * (a - a0))
                 u = r_z.apply(arm.el - arm.sh)
                 r_u = _lift(u, lift) * r_z
                 el_new = arm.elbow(r_u)
                 wrist = np.array([*target_xy, target_z + 0.03])
                 f_dir = wrist - el_new
-                r_aim = _align(r_u.apply(arm.ha - arm.el), f_dir)
+                r_aim = _palm_down(arm, v, r_u, f_dir, _align(r_u.apply(arm.ha - arm.el), f_dir))
                 upper_only = v.copy()
                 upper_only[arm.idx] = arm.apply(v, r_u, Rotation.identity())
                 if _clearance(arm, upper_only, tree, include_forearm=False) < ARM_CLEARANCE_M:
@@ -297,35 +371,53 @@ def _pose_abdomen_arm(v, faces, arm: _Arm, pose: ArmPose, rig: Rig, joints: dict
                 if _covers_pmi(arm.apply(v, r_u, r_aim, fore), pmi_xy, slack_m=0.005):
                     continue
 
-                def gap(delta_deg, r_aim=r_aim, f_dir=f_dir, r_u=r_u, idx=fore[::3]):
+                def penetrates(delta_deg, r_aim=r_aim, f_dir=f_dir, r_u=r_u, idx=fore[::2]):
                     p = arm.apply(v, r_u, _lift(f_dir, delta_deg) * r_aim, idx)
-                    h = surface.height(p[:, :2])
-                    over = np.isfinite(h)
-                    return (p[over, 2] - h[over]).min() if over.any() else np.inf
+                    return bool(surface.inside(p).any())
 
-                lo, hi = -30.0, 40.0
-                if not (gap(lo) < FOREARM_REST_GAP_M < gap(hi)):
+                # lower the forearm from its aim until it rests: the highest tilt that still
+                # enters the body, plus a little
+                lo, hi = -25.0, 25.0
+                if not penetrates(lo) or penetrates(hi):
                     continue
-                for _ in range(12):
+                for _ in range(9):   # 0.1 deg: 0.4 mm at the wrist
                     mid = 0.5 * (lo + hi)
-                    if gap(mid) < FOREARM_REST_GAP_M:
+                    if penetrates(mid):
                         lo = mid
                     else:
                         hi = mid
-                r_e = _lift(f_dir, hi) * r_aim
+                r_e = _lift(f_dir, hi + FOREARM_REST_MARGIN_DEG) * r_aim
+                # the cheap checks first: how steep, where the wrist is
+                j = arm.joints_after(r_u, r_e)
+                wrist_j = j[f"joint-{arm.side}-hand"]
+                fdir = wrist_j - j[f"joint-{arm.side}-elbow"]
+                rise_deg = float(np.degrees(np.arcsin(np.clip(fdir[2] / np.linalg.norm(fdir), -1.0, 1.0))))
+                if rise_deg > MAX_FOREARM_RISE_DEG:
+                    continue
+                under_wrist = surface.height(wrist_j[None, :2])[0]
+                if not np.isfinite(under_wrist) or wrist_j[2] - under_wrist > MAX_WRIST_ABOVE_SKIN_M:
+                    continue
                 full = v.copy()
                 full[arm.idx] = arm.apply(v, r_u, r_e)
-                # the subsampled search rests it on the skin; every vertex must stay out of it
-                h = surface.height(full[fore, :2])
-                over = np.isfinite(h)
-                if np.any(full[fore][over, 2] < h[over] - 0.002) or _covers_pmi(full[fore], pmi_xy):
+                pf = full[fore]
+                if (surface.inside(pf).any() or _covers_pmi(pf, pmi_xy)
+                        or surface.distance(pf[::3]).min() > FOREARM_REST_GAP_M):
                     continue
                 if not fits(full[arm.idx]):
                     continue
-                j = arm.joints_after(r_u, r_e)
+                # bend the wrist so the hand lies on the abdomen rather than going on up
+                # along the forearm: from flat (-rise) towards straight, the lowest that stays out
+                r_w = _bend_wrist(arm, v, r_u, r_e, f_dir, rise_deg, surface)
+                full[arm.idx] = arm.apply(v, r_u, r_e, r_w=r_w)
+                pf = full[fore]
+                if surface.inside(pf).any() or _covers_pmi(pf, pmi_xy):
+                    continue
                 elbow_angle = _angle_deg(j[f"joint-{arm.side}-hand"] - j[f"joint-{arm.side}-elbow"],
                                          j[f"joint-{arm.side}-elbow"] - arm.sh)
+                if elbow_angle > MAX_ELBOW_FLEXION_DEG:
+                    continue
                 applied = {"hand": "abdomen", "abduction_deg": float(a), "elbow_lift_deg": float(lift),
+                           "forearm_rise_deg": rise_deg,
                            "elbow_flexion_deg": elbow_angle, "hand_target_m": [float(across), float(below_try)],
                            "asked_abduction_deg": float(pose.abduction_deg),
                            "asked_hand_target_m": list(pose.hand_target_m)}

@@ -102,7 +102,7 @@ def _abducted_arm(rng) -> ArmPose:
 
 def _abdomen_arm(rng) -> ArmPose:
     return ArmPose(abduction_deg=_u(rng, 5.0, 25.0), hand="abdomen",
-                   hand_target_m=(_u(rng, -0.05, 0.08), _u(rng, 0.06, 0.16)))
+                   hand_target_m=(_u(rng, -0.05, 0.08), _u(rng, 0.08, 0.18)))
 
 
 def draw_posture(rng: np.random.Generator, family: str) -> Posture:
@@ -122,7 +122,7 @@ def draw_posture(rng: np.random.Generator, family: str) -> Posture:
         if which == "both":   # keep the two wrists apart: one hand above the other
             lx, ly = left.hand_target_m
             right = ArmPose(right.abduction_deg, hand="abdomen",
-                            hand_target_m=(right.hand_target_m[0], ly + 0.06 if ly < 0.12 else ly - 0.06))
+                            hand_target_m=(right.hand_target_m[0], ly + 0.06 if ly < 0.13 else ly - 0.06))
     else:
         neck = _u(rng, 10.0, 20.0)
         if rng.random() < 0.5:
