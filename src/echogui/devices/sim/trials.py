@@ -11,7 +11,9 @@ a benchmark to some posture families only filters trials, it never changes one:
                lowered pose, elbow 0-30 deg), neck flexed 0-10 deg;
 - `abducted`   at least one arm abducted 30-90 deg (the robot-side arm is limited to what
                stays on the mattress), elbows 0-60 deg, hands on the bed, neck 0-10 deg;
-- `abdomen`    one or both hands resting on the abdomen below the xiphoid, neck 0-10 deg;
+- `abdomen`    one or both hands resting on the abdomen 8-18 cm below the xiphoid, the other
+               arm along the side, neck 0-10 deg (the elbow flexes as far as the reach needs,
+               typically 100-120 deg; the 0-60 deg range is for hands on the bed);
 - `mixed_neck` one arm abducted 30-90 deg and the other hand on the abdomen, with the neck
                flexed 10-20 deg on a higher pillow: a combination and a neck range no other
                family has, so it can be held out of tuning entirely (HELD_OUT_POSTURE_FAMILY).
