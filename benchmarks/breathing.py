@@ -9,12 +9,12 @@ cast with and without the correction, and of re-building the body's ray-casting 
 (BVH) once, which a re-cast approach would pay every few tens of ms of a capture.
 
 Figures (2026-12-20, shared 2-core machine under load, CPU time):
-  body hits compared 13,853: |difference| median 0.000 mm, p95 0.19 mm, p99 1.06 mm; 97 rays
+  body hits compared 13,853: |difference| median 0.000 mm, p95 0.21 mm, p99 1.06 mm; 98 rays
   (0.7 %) beyond 2 mm, at grazing incidence (median cos 0.28) or where the raised surface
   hides another part; the uncorrected static mesh is 4.9 mm off (median).
-  cast of 90,000 rays: 34 ms without, 53 ms with the correction; re-building the body's BVH
-  13.6 ms each (a 2 x 9 s capture re-built every 50 ms: ~360 re-builds, ~5 s, more than a
-  whole capture costs now).
+  cast of 90,000 rays: 25-34 ms without, 35-53 ms with the correction (two runs); re-building
+  the body's BVH 12-14 ms each (a 2 x 9 s capture re-built every 50 ms: ~360 re-builds,
+  4-5 s, more than a whole capture costs now).
 
     .venv/bin/python benchmarks/breathing.py
 """

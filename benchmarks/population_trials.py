@@ -12,6 +12,22 @@ family the mean, worst, within-subject SD and converged share, then the worst tr
 
 Only the `tune` family is for looking at while developing; `validate` and `test` are kept
 unseen until the method is frozen (issue 10).
+
+Figures, tune family, the methods as merged on 2026-12-20 (main 3b269b2; 10 bodies x 8 trials,
+`--population tune --methods paper,ours,multiatlas`; mean / worst e_∥ over all trials,
+converged share, converged trials' mean and how many of them are > 20 mm):
+  ours        sides 16.9 / 62 mm, 55 %, 13.2 mm, 1    abducted 48.7 / 162 mm, 30 %, 22.4 mm, 5
+              abdomen 43.8 / 127 mm, 15 %, 13.9 mm, 1  mixed_neck 32.9 / 101 mm, 5 %, 32.0 mm, 1
+              all 35.6 / 162 mm, 26 % converged, 8 of the 21 converged > 20 mm (worst 32 mm)
+  multiatlas  all 36.2 / 156 mm, 26 %, 7 converged > 20 mm (the same pattern per family)
+  paper       all 52.1 / 215 mm, 62 %, 32 converged > 20 mm (worst 93 mm)
+  Every posture family away from the sides breaks 'ours' (15-30 % converged; abducted arms give
+  the worst errors, 120-160 mm, the fits landing on the upper arm); half the 'sides' trials fail
+  too. 'sides' trials with parts switched off (ours; 20 trials each): the planner's aim instead
+  of the operator's 19.4 mm mean, 60 %; no shift/yaw/sink 16.8 mm, 50 %; posture only (no
+  placement, bumps or breathing, planner's aim) 10.4 mm mean, 20.9 mm worst, 75 % converged: the
+  population bodies alone double the shipped benchmark's 4.7 mm, and placement, breathing,
+  bumps and the operator's aim together take it to 17 mm.
 """
 
 from __future__ import annotations

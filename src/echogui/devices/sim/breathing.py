@@ -13,10 +13,10 @@ moves each body hit to the displaced surface to first order: the hit's triangle,
 the displacement d at the hit (barycentric w), meets the ray at r + (n.d) / (n.dir). That is
 exact where the weight is uniform over the triangle. Against a re-cast of the displaced mesh
 (benchmarks/breathing.py, 10 mm breathing at the top of a breath, 20,000 rays over the
-chest): median 0.000 mm, p95 0.19 mm, p99 1.1 mm; 0.7 % of the body hits beyond 2 mm, at
-grazing incidence or where the raised surface hides another part. Cost: 53 ms instead of 34
-ms for a 90,000-ray cast; re-building the body's BVH costs ~14 ms each time, i.e. seconds for
-a capture re-built every few tens of ms.
+chest): median 0.000 mm, p95 0.2 mm, p99 1.1 mm; 0.7 % of the body hits beyond 2 mm, at
+grazing incidence or where the raised surface hides another part. Cost: 35-53 ms instead of
+25-34 ms for a 90,000-ray cast; re-building the body's BVH costs 12-14 ms each time, i.e.
+seconds for a capture re-built every few tens of ms.
 """
 
 from __future__ import annotations

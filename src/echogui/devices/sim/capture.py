@@ -60,8 +60,10 @@ class SimOptions:
     clearance_m: float = 0.10
     tilts_deg: tuple = (12.0, -12.0)
     lateral_offsets_m: tuple = (0.07, 0.10)
-    # a widened patient (devices/sim/patient.py) instead of `phantom` at the bed marks, and
-    # sweeps aimed by a SweepSpec (devices/sim/sweep_aim.py) instead of the four fields above
+    # a widened patient (devices/sim/patient.py) instead of `phantom` at the bed marks (then
+    # phantom, patient_shift_m and patient_yaw_deg are ignored: the spec has its placement),
+    # and sweeps aimed by a SweepSpec (devices/sim/sweep_aim.py) instead of speed, clearance,
+    # tilts and lateral offsets above
     patient: object = None              # PatientSpec | None
     sweep: object = None                # SweepSpec | None
 
