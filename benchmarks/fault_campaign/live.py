@@ -1,6 +1,6 @@
 """The live world: LiDAR unplugged, protective stop, robot connection dropped and controller
 restarted at a random moment of a calibration, the sweeps or the move to the pre-contact
-pose, on the simulated world through the real drivers and devices.acquisition's functions
+pose, on the simulated world through the real drivers and devices.capture / devices.motion
 (what the GUI's workers run).
 
 Each trial runs the phase on a worker thread as the app does, injects the fault after a
@@ -31,6 +31,7 @@ from echogui.core import planning
 from echogui.core.geometry import make_T
 from echogui.core.session import Session
 from echogui.devices import acquisition as acq
+from echogui.devices import capture, motion
 from echogui.devices.lidar.c1 import RPLidarC1
 from echogui.devices.profile import DeviceProfile, start_world
 from echogui.devices.robot import kinematics as kin
@@ -145,14 +146,14 @@ def trial(cell: Cell, fault: str, phase: str, delay_s: float, workdir: Path) -> 
     def work():
         try:
             if phase == "calibration":
-                acq.calibrate_capture(cell.robot, cell.lidar, cell.envelope, cell.poses, session, progress, stop,
-                                      cell.cal)
+                capture.calibrate_capture(cell.robot, cell.lidar, cell.envelope, cell.poses, session, progress, stop,
+                                          cell.cal)
             elif phase == "sweeps":
-                acq.sweep_capture(cell.robot, cell.lidar, cell.envelope, cell.sweeps, session, progress, stop,
-                                  lambda b, i: shown.append(np.array(b.t)), PARAMS)
+                capture.sweep_capture(cell.robot, cell.lidar, cell.envelope, cell.sweeps, session, progress, stop,
+                                      lambda b, i: shown.append(np.array(b.t)), PARAMS)
             else:
-                acq.move_to_pose(cell.robot, cell.envelope, _precontact_target(), progress=progress, stop=stop,
-                                 params=PARAMS)
+                motion.move_to_pose(cell.robot, cell.envelope, _precontact_target(), progress=progress, stop=stop,
+                                    params=PARAMS)
             outcome["ok"] = True
         except acq.AcquisitionError as exc:
             outcome["error"] = exc
@@ -300,11 +301,11 @@ def _dry_run(cell: Cell, phase: str, workdir: Path) -> float | None:
     session = Session.create(workdir, "dry")
     t0 = time.monotonic()
     if phase == "calibration":
-        acq.calibrate_capture(cell.robot, cell.lidar, cell.envelope, cell.poses, session, params=cell.cal)
+        capture.calibrate_capture(cell.robot, cell.lidar, cell.envelope, cell.poses, session, params=cell.cal)
     elif phase == "sweeps":
-        acq.sweep_capture(cell.robot, cell.lidar, cell.envelope, cell.sweeps, session, params=PARAMS)
+        capture.sweep_capture(cell.robot, cell.lidar, cell.envelope, cell.sweeps, session, params=PARAMS)
     else:
-        acq.move_to_pose(cell.robot, cell.envelope, _precontact_target(), params=PARAMS)
+        motion.move_to_pose(cell.robot, cell.envelope, _precontact_target(), params=PARAMS)
     return time.monotonic() - t0
 
 

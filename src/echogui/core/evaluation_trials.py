@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from echogui.core.errors import InputError
+from echogui.core.files import regular_file
 
 COLUMNS = ("subject", "trial", "probe_x_m", "probe_y_m", "probe_z_m", "normal_x", "normal_y", "normal_z",
            "marker_x_m", "marker_y_m", "marker_z_m")
@@ -53,8 +54,6 @@ _FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
 def read_trials_csv(path) -> list[dict]:
     """Rows of TRIALS.csv, checked: names printable and short, every number finite, points
     within MAX_COORD_M of the base, normals finite and not zero. InputError with the line."""
-    from echogui.core.io import regular_file
-
     path = regular_file(path, "trials file")
     if path.stat().st_size > MAX_TRIALS_BYTES:
         raise InputError(f"trials file is larger than {MAX_TRIALS_BYTES >> 20} MB", path)

@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import stat
 import tempfile
 import zipfile
 from io import BytesIO
@@ -21,7 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
+from echogui.core import ply
 from echogui.core.errors import InputError
+from echogui.core.files import regular_file  # noqa: F401 - also this module's API
 
 # ---------------------------------------------------------------------------------------
 # atomic writes
@@ -90,22 +91,6 @@ def save_npz_atomic(path: str | Path, **arrays) -> None:
 
 MAX_JSON_BYTES = 64 << 20  # a calibration with every residual is ~1 MB
 MAX_NPZ_BYTES = 4 << 30    # uncompressed; a capture is a few MB
-
-
-def regular_file(path: str | Path, what: str) -> Path:
-    """`path` as a Path if it names an existing regular file (a symlink to one counts),
-    else InputError: missing, or a folder, FIFO, socket or device (reading a FIFO would
-    block, a device never ends)."""
-    path = Path(path)
-    try:
-        st = path.stat()
-    except FileNotFoundError:
-        raise InputError(f"no such {what}", path) from None
-    except OSError as exc:
-        raise InputError(f"cannot open {what} ({exc.strerror or exc})", path) from None
-    if not stat.S_ISREG(st.st_mode):
-        raise InputError(f"{what} is not a regular file", path)
-    return path
 
 
 def read_json(path: str | Path, what: str = "JSON file") -> dict:
@@ -338,6 +323,4 @@ def read_cloud_ply(path: str | Path, what: str = "point cloud", min_points: int 
     """Read a PLY cloud -> (points (N,3) float64, attributes dict). Raises InputError.
     The one reader (`core.ply`): header checked against the file size, finite points of a
     plausible size in metres; rows with a NaN/inf coordinate dropped and counted."""
-    from echogui.core import ply
-
     return ply.read_cloud(path, what, min_points)

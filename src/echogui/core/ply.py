@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from echogui.core.errors import InputError
+from echogui.core.files import regular_file
 
 # Coordinates are metres in the work cell ({B}) or a body's frame ({P}): the C1 reaches
 # 12 m, the arm 0.85 m. Anything farther is not a measurement of this cell (or not metres),
@@ -122,8 +123,6 @@ def read_elements(path: str | Path, what: str = "PLY file") -> tuple[Header, dic
     """(header, {element name: structured array}) of a PLY file; InputError if it is not a
     complete, well-formed PLY file."""
     from plyfile import PlyData  # noqa: PLC0415 - only the readers need it
-
-    from echogui.core.io import regular_file  # noqa: PLC0415 - io imports this module lazily too
 
     path = regular_file(path, what)
     try:

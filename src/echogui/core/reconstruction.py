@@ -8,6 +8,7 @@ with no return, outside the sector, or outside the robot stream's time span are 
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -15,11 +16,12 @@ import numpy as np
 
 from echogui.core import geometry
 from echogui.core.errors import InputError
+from echogui.core.sweep_capture import SweepCapture
 
 
 @dataclass(frozen=True)
 class ReconstructionParams:
-    sector_deg: tuple[float, float] = (135.0, 225.0)
+    sector_deg: tuple[float, float] = geometry.SECTOR_DEG
     min_range_m: float = 0.05
     max_range_m: float = 12.0
     # LiDAR timestamps are taken on arrival at the host; a sample was measured this long
@@ -48,12 +50,13 @@ class RawCloud:
         return len(self.points)
 
 
-def reconstruct(sweeps: dict, T_C_L: np.ndarray, params: ReconstructionParams = ReconstructionParams()) -> RawCloud:
-    """Map every valid in-sector return of a sweep capture into {B}."""
-    angle = np.asarray(sweeps["angle_deg"], dtype=float)
-    rng = np.asarray(sweeps["range_m"], dtype=float)
-    t = np.asarray(sweeps["lidar_t"], dtype=float) - params.latency_s
-    sweep = np.asarray(sweeps["sweep_index"])
+def reconstruct(sweeps: SweepCapture | Mapping[str, np.ndarray], T_C_L: np.ndarray,
+                params: ReconstructionParams = ReconstructionParams()) -> RawCloud:
+    """Map every valid in-sector return of a sweep capture (or a mapping of its keys, such as a
+    loaded SWEEPS.npz) into {B}."""
+    sweeps = SweepCapture.from_arrays(sweeps)
+    angle, rng, sweep = sweeps.angle_deg, sweeps.range_m, sweeps.sweep_index
+    t = sweeps.lidar_t - params.latency_s
     n_total = angle.size
 
     has_return = geometry.valid_return_mask(rng, params.min_range_m, params.max_range_m)
@@ -61,8 +64,8 @@ def reconstruct(sweeps: dict, T_C_L: np.ndarray, params: ReconstructionParams = 
     keep = has_return & in_sector
     idx = np.flatnonzero(keep)
 
-    robot_t = np.asarray(sweeps["robot_t"], dtype=float)
-    T_B_C, in_time = geometry.interpolate_poses(t[idx], robot_t, sweeps["robot_tcp_poses"])
+    robot_t = sweeps.robot_t
+    T_B_C, in_time = geometry.interpolate_poses(t[idx], robot_t, sweeps.robot_tcp_poses)
     j = np.clip(np.searchsorted(robot_t, t[idx], side="right"), 1, max(robot_t.size - 1, 1))
     gap = robot_t[j] - robot_t[j - 1] if robot_t.size > 1 else np.full(idx.size, np.inf)
     in_gap = in_time & (gap > params.max_robot_gap_s)

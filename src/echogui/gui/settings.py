@@ -1,14 +1,9 @@
-"""Operator settings remembered between runs (QSettings), and the dialog that edits them.
-
-The model is a plain dataclass so that pages and workers can be handed a snapshot of it
-without touching QSettings from another thread.
-"""
+"""The operator's settings (`workflow.settings.AppSettings`) remembered between runs in
+QSettings, and the dialog that edits them."""
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
-from pathlib import Path
 
 from PySide6.QtCore import QSettings
 from PySide6.QtWidgets import (
@@ -23,51 +18,10 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
-from echogui.core.planning import DEFAULT_SWEEP_SPEED_M_S
+from echogui.workflow.settings import AppSettings, acquisition_defaults
 
 ORGANISATION = "echogui"
 APPLICATION = "echogui"
-MAX_RECENT = 8
-
-
-@dataclass
-class AppSettings:
-    profile: str = "simulated"  # 'simulated' | 'hardware'
-    serial_port: str = ""  # empty = auto-detect the CP210x
-    robot_host: str = "192.168.1.10"
-    phantom: str = ""  # simulated world: empty = the world's default subject
-    clearance_mm: float = 100.0  # d_safe between the LiDAR sweep and the body
-    # the planner's sweep speed (core.planning.DEFAULT_SWEEP_SPEED_M_S, which says why 50 mm/s)
-    sweep_speed_mm_s: float = 1000.0 * DEFAULT_SWEEP_SPEED_M_S
-    move_speed_mm_s: float = 50.0
-    standoff_mm: float = 50.0  # pre-contact stand-off along the normal (core.probe_pose default)
-    # robot transfers between calibration poses / to a sweep start, and LiDAR revolutions a
-    # calibration pose: 0 = devices.acquisition.AcquisitionParams' defaults (the one place
-    # they are set, with their reasons)
-    transfer_speed_mm_s: float = 0.0
-    transfer_acc_mm_s2: float = 0.0
-    calibration_revolutions: float = 0.0  # LiDAR revolutions per calibration pose; 0 = default
-    robot_stale_after_s: float = 0.0  # robot state older than this = connection lost; 0 = per profile
-    evaluation_mode: bool = False  # enables the Marker step
-    sessions_dir: str = str(Path.home() / "echogui-sessions")
-    last_calibration: str = ""  # calibration.json of the last accepted calibration, for reuse
-    recent_sessions: list[str] = field(default_factory=list)
-
-    def add_recent(self, path: str | Path) -> None:
-        p = str(Path(path))
-        self.recent_sessions = [p] + [r for r in self.recent_sessions if r != p]
-        del self.recent_sessions[MAX_RECENT:]
-
-
-def acquisition_defaults() -> dict:
-    """What a 0 in the transfer / revolution settings stands for (AcquisitionParams' defaults)."""
-    try:
-        from echogui.devices.acquisition import AcquisitionParams
-    except ImportError:  # devices not installed: the dialog still opens
-        return {"transfer_speed_mm_s": float("nan"), "calibration_revolutions": float("nan")}
-    p = AcquisitionParams()
-    return {"transfer_speed_mm_s": 1000.0 * p.move_speed_m_s, "transfer_acc_mm_s2": 1000.0 * p.move_acc_m_s2,
-            "calibration_revolutions": float(p.revolutions_per_pose)}
 
 
 def _qsettings() -> QSettings:

@@ -7,7 +7,11 @@ from functools import partial
 from PySide6.QtCore import Signal, Slot
 from PySide6.QtWidgets import QFormLayout, QHBoxLayout, QMessageBox, QProgressBar, QPushButton
 
-from echogui.gui import tasks
+from echogui.devices.interfaces import Robot
+from echogui.devices.lidar.samples import LidarHealth, LidarInfo
+from echogui.gui.workers import Step
+from echogui.workflow.connect import DeviceSet, connect
+from echogui.workflow.status import DeviceStatus
 from echogui.gui.pages.base import Page, wrapped_label
 
 
@@ -52,16 +56,11 @@ class ConnectPage(Page):
         self.layout_.addWidget(self.progress)
         self.layout_.addWidget(self.state_label)
         self.layout_.addStretch(1)
-        self._connect_runner = self.runner("connect")
-        self._connect_runner.progress.connect(self._on_progress)
-        self._connect_runner.finished.connect(self._on_connected)
-        self._connect_runner.failed.connect(self._on_failed)
-        self._connect_runner.cancelled.connect(self._on_cancelled)
-        self._disconnect_runner = self.runner("disconnect")
-        self._disconnect_runner.done.connect(self._refresh)
-        self._recover_runner = self.runner("recover")
-        self._recover_runner.finished.connect(self._on_recovered)
-        self._recover_runner.failed.connect(self._on_recover_failed)
+        self._connect_runner = self.runner("connect",
+                                           progress=self._on_progress, finished=self._on_connected,
+                                           failed=self._on_failed, cancelled=self._on_cancelled)
+        self._disconnect_runner = self.runner("disconnect", done=self._refresh)
+        self._recover_runner = self.runner("recover", finished=self._on_recovered, failed=self._on_recover_failed)
         self.recover_button.clicked.connect(self.recover)
         controller.status.connect(self._on_status)
         self.connect_button.clicked.connect(self.start_connect)
@@ -70,12 +69,6 @@ class ConnectPage(Page):
         controller.devices_changed.connect(self._refresh)
         self._refresh()
 
-    def missing(self) -> list[str]:
-        m = tasks.missing_modules(tasks.DEVICE_MODULES)
-        if self.controller.settings.profile == "simulated":
-            m += tasks.missing_modules(tasks.SIM_MODULES)
-        return m
-
     @Slot()
     def _refresh(self) -> None:
         s = self.controller.settings
@@ -83,20 +76,15 @@ class ConnectPage(Page):
             self.profile_label.setText("simulated world" + (f" (subject {s.phantom})" if s.phantom else ""))
         else:
             self.profile_label.setText(f"hardware — LiDAR {s.serial_port or 'auto-detect'}, robot {s.robot_host}")
-        missing = self.missing()
-        self.show_unavailable(missing)
         busy = self.busy
         connected = self.controller.connected
-        self.connect_button.setEnabled(not missing and not connected and not busy)
+        self.connect_button.setEnabled(not connected and not busy)
         self.disconnect_button.setEnabled(connected and not busy)
         d = self.controller.devices
         if d is not None:
-            info = d.info
-            self.lidar_label.setText(f"{info.get('lidar_port', '?')} — {_describe(d.lidar_info)}; "
-                                     f"health {_describe(d.lidar_health)}")
-            if d.robot is not None and hasattr(d.robot, "host"):
-                self.robot_label.setText(f"{d.robot.host} — connected")
-            self.robot_label.setText(f"{info.get('robot_host', '?')} — connected")
+            self.lidar_label.setText(f"{d.lidar_port} — {_describe_info(d.lidar_info)}; "
+                                     f"health {_describe_health(d.lidar_health)}")
+            self.robot_label.setText(f"{d.robot.host} — connected")
             self.state_label.setText("Connected. Continue with Calibrate.")
         elif not busy:
             self.lidar_label.setText("—")
@@ -113,7 +101,8 @@ class ConnectPage(Page):
         self.progress.setValue(0)
         self.progress.show()
         self.state_label.setText("Connecting…")
-        self._connect_runner.start(partial(tasks.connect_devices, self.controller.settings))
+        s = self.controller.settings
+        self._connect_runner.start(Step(connect, s.device_profile(), robot_stale_after_s=s.robot_stale_after_s or None))
         self._refresh()
 
     @Slot()
@@ -123,13 +112,12 @@ class ConnectPage(Page):
             return
         self.controller.set_devices(None)
         self.state_label.setText("Disconnecting…")
-        self._disconnect_runner.start(partial(tasks.disconnect_devices, d))
+        self._disconnect_runner.start(partial(_close, d))
         self._refresh()
 
     @Slot(object)
-    def _on_status(self, snap: dict) -> None:
-        robot = snap.get("robot") or {}
-        stopped = bool(robot.get("protective_stop"))
+    def _on_status(self, snap: DeviceStatus) -> None:
+        stopped = snap.robot is not None and snap.robot.protective_stop
         self.recover_button.setVisible(stopped)
         self.recover_button.setEnabled(stopped and not self._recover_runner.running)
 
@@ -139,24 +127,15 @@ class ConnectPage(Page):
         d = self.controller.devices
         if d is None or d.robot is None or self._recover_runner.running or self.recover_box is not None:
             return
-        box = QMessageBox(QMessageBox.Question, "Unlock the protective stop?",
-                          "Has the cause of the protective stop been checked, and is the patient safe?",
-                          QMessageBox.Cancel, self)
-        self.recover_confirm = box.addButton("Unlock", QMessageBox.AcceptRole)
-        box.setDefaultButton(QMessageBox.Cancel)
-        box.finished.connect(self._on_recover_answer)
-        self.recover_box = box
-        box.open()
+        self.recover_box, self.recover_confirm = self.ask(
+            QMessageBox.Question, "Unlock the protective stop?",
+            "Has the cause of the protective stop been checked, and is the patient safe?", "Unlock",
+            self._on_recover_answer)
 
-    @Slot(int)
-    def _on_recover_answer(self, _code: int) -> None:
-        box, self.recover_box = self.recover_box, None
-        if box is None:
-            return
-        confirmed = box.clickedButton() is self.recover_confirm
-        box.deleteLater()
+    def _on_recover_answer(self, confirmed: bool) -> None:
+        self.recover_box = None
         d = self.controller.devices
-        if not confirmed or d is None or d.robot is None or self._recover_runner.running:
+        if not confirmed or d is None or self._recover_runner.running:
             return
         self.state_label.setText("Unlocking the protective stop…")
         self._recover_runner.start(partial(_recover, d.robot))
@@ -191,9 +170,7 @@ class ConnectPage(Page):
     @Slot(str)
     def _on_failed(self, message: str) -> None:
         self.progress.hide()
-        self.state_label.setText(f"Could not connect: {message}")
-        self.controller.set_failed("connect", message)
-        self.controller.error.emit("Could not connect", message)
+        self.report_failure("Could not connect", message, self.state_label, "Could not connect")
         self._refresh()
 
     @Slot()
@@ -203,16 +180,17 @@ class ConnectPage(Page):
         self._refresh()
 
 
-def _recover(robot, ctx) -> None:
+def _recover(robot: Robot, ctx) -> None:
     robot.recover_protective_stop()
 
 
-def _describe(obj) -> str:
-    if obj is None:
-        return "?"
-    if hasattr(obj, "status_name"):
-        return str(obj.status_name) + (f" (error code {obj.error_code})" if getattr(obj, "error_code", 0) else "")
-    if hasattr(obj, "firmware"):
-        return (f"model {getattr(obj, 'model', '?')}, firmware {obj.firmware}, hardware "
-                f"{getattr(obj, 'hardware', '?')}, serial {getattr(obj, 'serial_hex', '?')}")
-    return str(obj)
+def _close(devices: DeviceSet, ctx) -> None:
+    devices.close()
+
+
+def _describe_info(info: LidarInfo) -> str:
+    return f"model {info.model}, firmware {info.firmware}, hardware {info.hardware}, serial {info.serial_hex}"
+
+
+def _describe_health(health: LidarHealth) -> str:
+    return health.status_name + (f" (error code {health.error_code})" if health.error_code else "")
