@@ -222,3 +222,30 @@ def test_evaluate_trials_writes_formulas_as_text(tmp_path, capfd):
     p.rename(tmp_path / "trials.csv")
     assert main(["evaluate-trials", str(tmp_path / "trials.csv"), "-o", str(tmp_path)]) == 2
     _one_line(capfd, "overwrite the input")
+
+
+@pytest.mark.parametrize("argv", [
+    ["calibrate", "{cap}", "-o", "{out}/CALIBRATION.json"],
+    ["reconstruct", "{cap}", "--calibration", "{cal}", "-o", "{out}/raw.ply"],
+    ["preprocess", "{cloud}", "-o", "{out}/clean.ply"],
+    ["estimate", "{cloud}", "-o", "{out}/pose.json"],
+    ["evaluate-surface", "{cloud}", "{cloud}", "-o", "{out}/metrics.json"],
+    ["evaluate-trials", "{csv}", "-o", "{out}/report"],
+    ["simulate", "sweeps", "-o", "{out}/capture.npz"],
+    ["session", "export", "{session}", "-o", "{out}/s.zip"],
+    ["exam", "-o", "{out}/exam"],
+], ids=lambda a: " ".join(a[:2]))
+def test_every_output_that_cannot_be_written_is_one_line_before_any_work(tmp_path, capfd, cloud, argv):
+    """An output under a path that is not a folder (what a read-only or missing folder is to a
+    user who is not root): exit 2, one line naming it, and nothing started (no world, no
+    capture, no partial file)."""
+    blocker = tmp_path / "not-a-folder"
+    blocker.write_text("a file where a folder should be")
+    names = {"cap": tmp_path / "cap.npz", "cal": tmp_path / "cal.json", "cloud": cloud,
+             "csv": tmp_path / "t.csv", "session": make_session(tmp_path / "sessions").path, "out": blocker}
+    names["cap"].write_bytes(b"x")
+    _write_calibration(names["cal"])
+    names["csv"].write_text(HEAD + TRIAL)
+    assert main([a.format(**{k: str(v) for k, v in names.items()}) for a in argv]) == 2
+    _one_line(capfd, "not-a-folder")
+    assert blocker.read_text() == "a file where a folder should be"
