@@ -214,3 +214,21 @@ def test_stop_stops_the_robot_at_once(robot, envelope, fast):
     assert np.linalg.norm(p - p[0], axis=1).max() < 0.03
     assert raised - marks["stop"] < 0.5
     assert still(robot) < 1e-5
+
+
+def test_a_stop_pressed_after_a_fault_the_phase_had_not_seen_names_the_fault(robot, world):
+    """The operator is often quicker than a dropped connection's stale time: the message must
+    still say what happened to the robot, not only that STOP was pressed."""
+    aborted = acq.AcquisitionAborted("stopped by the operator")
+    assert acq.explain(aborted, robot) == "stopped by the operator"  # a healthy robot: the stop is all
+    assert world.command("pstop") == "ok"
+    deadline = time.monotonic() + 5.0
+    while robot.fault() is None:
+        assert time.monotonic() < deadline, "the protective stop was never reported"
+        time.sleep(0.01)
+    with pytest.raises(acq.AcquisitionAborted) as ei:
+        with acq.stopping_on_failure(robot, "the move to the target"):
+            raise aborted
+    text = str(ei.value)
+    assert text.startswith("the move to the target stopped: ") and "protective stop" in text.lower()
+    assert text.endswith("(then stopped by the operator)") and "\n" not in text

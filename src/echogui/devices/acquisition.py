@@ -136,14 +136,34 @@ def stop_robot(robot: Robot, cause: BaseException | None = None) -> None:
 @contextmanager
 def stopping_on_failure(robot: Robot, what: str):
     """A motion that fails for any reason but our own (AcquisitionError) stops the robot and
-    becomes an AcquisitionError naming `what` ("the retreat stopped: ...")."""
+    becomes an AcquisitionError naming `what` ("the retreat stopped: ..."). A STOP while the
+    robot has a fault says the fault (`explain`)."""
     try:
         yield
+    except AcquisitionAborted as exc:
+        text = explain(exc, robot)
+        if text == str(exc):
+            raise
+        raise AcquisitionAborted(f"{what} stopped: {text}", partial=exc.partial) from exc
     except AcquisitionError:
         raise
     except Exception as exc:
         stop_robot(robot, exc)
         raise AcquisitionError(f"{what} stopped: {describe_fault(exc)}") from exc
+
+
+def explain(exc: Exception, robot: Robot | None = None) -> str:
+    """`describe_fault(exc)`, except for a STOP pressed while the robot had a fault the phase
+    had not seen yet (a dropped connection is noticed within the stale time, the operator is
+    often quicker): then the fault comes first, since it is what the operator must act on."""
+    if isinstance(exc, AcquisitionAborted) and robot is not None:
+        try:
+            fault = robot.fault()
+        except Exception:  # noqa: BLE001 - a robot that cannot say has nothing to add
+            fault = None
+        if fault is not None:
+            return f"{describe_fault(fault)} (then stopped by the operator)"
+    return describe_fault(exc)
 
 
 def describe_fault(exc: Exception) -> str:

@@ -21,7 +21,7 @@ from echogui.core.errors import DegenerateCalibrationError
 from echogui.core.planning import SweepPath
 from echogui.core.sweep_capture import SweepCapture
 from echogui.devices.acquisition import (AcquisitionAborted, AcquisitionError, AcquisitionParams, PlanRefused,
-                                         ProgressFn, describe_fault, is_stopped, notify, stop_robot)
+                                         ProgressFn, explain, is_stopped, notify, stop_robot)
 from echogui.devices.interfaces import Lidar, Robot
 from echogui.devices.lidar.samples import SampleBlock
 from echogui.devices.motion import (execute_motion, plan_calibration_tour, plan_transfer, planned_duration, run_motions,
@@ -152,7 +152,7 @@ def calibrate_capture(robot: Robot, lidar: Lidar, envelope: SafetyEnvelope, pose
         raise PlanRefused(f"the calibration tour is refused before moving: {exc}", exc.reasons) from exc
     except Exception as exc:
         cls = AcquisitionAborted if isinstance(exc, AcquisitionAborted) else AcquisitionError
-        raise cls(f"calibration capture stopped before the first move: {describe_fault(exc)}") from exc
+        raise cls(f"calibration capture stopped before the first move: {explain(exc, robot)}") from exc
     try:
         if started_scan:
             lidar.start_scan()
@@ -185,7 +185,7 @@ def calibrate_capture(robot: Robot, lidar: Lidar, envelope: SafetyEnvelope, pose
         stop_robot(robot, exc)
         saved = session is not None and bool(tcp)
         cls = AcquisitionAborted if isinstance(exc, AcquisitionAborted) else AcquisitionError
-        raise cls(f"calibration capture stopped at pose {k + 1}/{K}: {describe_fault(exc)}" + _kept(tcp, K, saved),
+        raise cls(f"calibration capture stopped at pose {k + 1}/{K}: {explain(exc, robot)}" + _kept(tcp, K, saved),
                   partial=saved) from exc
     finally:
         if started_scan:
@@ -416,7 +416,7 @@ def sweep_capture(robot: Robot, lidar: Lidar, envelope: SafetyEnvelope, paths: l
         kept = (f"the {count} samples captured so far are saved, marked incomplete" if saved
                 else f"nothing was saved{note}" if count == 0 or session is None
                 else f"the {count} samples captured were not saved{note}")
-        msg = f"sweeps stopped {where[0]}: {describe_fault(exc)}; {kept}"
+        msg = f"sweeps stopped {where[0]}: {explain(exc, robot)}; {kept}"
         if isinstance(exc, PlanRefused) and not blocks:
             raise PlanRefused(msg, exc.reasons) from exc
         cls = AcquisitionAborted if isinstance(exc, AcquisitionAborted) else AcquisitionError
