@@ -102,10 +102,13 @@ def _reference(decoder_cls, raw: bytes, unit: int) -> dict:
             for i, o in enumerate(out.capsule_offset.tolist())}
 
 
-def _judge(decoder_cls, new_offsets, ref, unit):
-    """A function counting the wrong samples of one decoder output."""
+def _judge(decoder_cls, new_offsets, ref, unit, in_place: bool = False):
+    """A function counting the wrong samples of one decoder output: [wrong, of them wrong in
+    the distance alone]. The second is counted where bytes kept their places (flips): a node
+    whose angle and quality are right but whose distance is not was hit in the two distance
+    bytes, which no check of the standard format covers (no decoder can refuse it)."""
     where = {int(o): u for u, o in enumerate(new_offsets) if o >= 0}
-    wrong = [0]
+    wrong = [0, 0]
     if decoder_cls is P.NodeDecoder:
         def judge(out):
             for o, a, d, q in zip(out.offset.tolist(), out.angle_q6.tolist(), out.dist_q2.tolist(),
@@ -113,6 +116,8 @@ def _judge(decoder_cls, new_offsets, ref, unit):
                 u = where.get(o)
                 if u is None or ref.get(u) != (a, d, q):
                     wrong[0] += 1
+                    r = ref.get(o // unit) if in_place and o % unit == 0 else None
+                    wrong[1] += r is not None and r[0] == a and r[2] == q and r[1] != d
     else:
         k = P.CAPSULE_SAMPLES
 
@@ -144,12 +149,13 @@ def run(scale: float = 1.0, seed: int = 0) -> dict:
         for ratio in RATIOS:
             for kind in KINDS:
                 data, new = corrupt(raw, ratio, kind, rng, unit)
-                judge, wrong = _judge(cls, new, ref, unit)
+                judge, wrong = _judge(cls, new, ref, unit, in_place=kind == "flipped")
                 exc, longest, growth, emitted = _feed_all(cls(), data, rng, judge)
                 rows.append({"decoder": name, "input": f"{kind} {100 * ratio:g} %", "ratio": ratio,
                              "exceptions": exc, "hangs": int(longest > HANG_S), "longest_feed_ms": 1e3 * longest,
                              "memory_growth_B": growth, "emitted": emitted, "wrong": wrong[0],
-                             "wrong_pct": 100.0 * wrong[0] / max(emitted, 1)})
+                             "wrong_pct": 100.0 * wrong[0] / max(emitted, 1),
+                             "distance_only_pct": 100.0 * wrong[1] / max(emitted, 1)})
     worst_low = max(r["wrong_pct"] for r in rows if r["ratio"] == 0.001)
     targets = {
         "C1 exceptions": (sum(r["exceptions"] for r in rows), 0),
@@ -168,4 +174,8 @@ def report(res: dict) -> list[str]:
         lines.append(f"{r['decoder']:9s} {r['input']:22s} {r['emitted']:9d} {r['wrong']:8d} {wp:>8s} "
                      f"{r['exceptions']:4d} {r['hangs']:4d} {r['longest_feed_ms']:11.2f} "
                      f"{r['memory_growth_B'] / 1024:8.1f}")
+    for r in res["rows"]:
+        if r["decoder"] == "nodes" and r["input"] == "flipped 0.1 %":
+            lines.append(f"  nodes, flipped 0.1 %: {r['distance_only_pct']:.3f} % of the samples are wrong in the "
+                         "distance alone, which the standard format does not check: no decoder can refuse them")
     return lines
