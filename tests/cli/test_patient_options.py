@@ -61,3 +61,27 @@ def test_the_world_refuses_a_bad_patient_in_one_line(capsys):
     rc = cli_main(["sim", "--population", "tune:1:x"])
     err = capsys.readouterr().err
     assert rc == 2 and "--population must be" in err and err.count("\n") == 1
+
+
+@pytest.mark.parametrize("spec, message", [
+    ('{"body": ' + "[" * 100_000 + "]" * 100_000 + "}", "nested too deeply"),
+    ('{"body": "tune-01", "seed": ' + "9" * 5000 + "}", "not a valid patient spec"),
+    (b"\xff\xfe{}", "not a valid patient spec file"),
+    ('{"body": 5}', "no body named '5'"),
+    ('{"body": "tune-01", "posture": "lying"}', "not a valid patient spec"),
+    ('{"body": "tune-01", "placement": [1, 2]}', "not a valid patient spec"),
+    ("fifo", "not a regular file"),
+])
+def test_a_patient_spec_file_python_cannot_or_should_not_parse_is_one_line(tmp_path, capsys, spec, message):
+    import os
+    p = tmp_path / "spec.json"
+    if spec == "fifo":
+        os.mkfifo(p)  # reading it would block forever
+    else:
+        p.write_bytes(spec if isinstance(spec, bytes) else spec.encode())
+    for arg in ([str(p)] if spec == "fifo" or isinstance(spec, bytes) else [str(p), spec]):
+        rc = cli_main(["simulate", "sweeps", "-o", str(tmp_path / "x.npz"), "--patient-json", arg])
+        err = capsys.readouterr().err
+        assert rc == 2, err
+        assert message in err and err.count("\n") == 1 and "Traceback" not in err, err
+    assert not (tmp_path / "x.npz").exists()

@@ -101,17 +101,29 @@ def read_json(path: str | Path, what: str = "JSON file") -> dict:
     try:
         if path.stat().st_size > MAX_JSON_BYTES:
             raise InputError(f"{what} is larger than {MAX_JSON_BYTES >> 20} MB", path)
-        data = json.loads(path.read_bytes().decode("utf-8"))
+        data = path.read_bytes()
     except InputError:
         raise
     except OSError as exc:
         raise InputError(f"cannot read {what} ({exc.strerror or exc})", path) from None
+    return parse_json(data, what, path)
+
+
+def parse_json(data: bytes | str, what: str = "JSON", path=None) -> dict:
+    """A JSON object from text (a file's bytes, or JSON given on the command line): the
+    checks of `read_json` after the file's."""
+    try:
+        if len(data) > MAX_JSON_BYTES:
+            raise InputError(f"{what} is larger than {MAX_JSON_BYTES >> 20} MB", path)
+        obj = json.loads(data.decode("utf-8") if isinstance(data, bytes) else data)
+    except InputError:
+        raise
     except (UnicodeDecodeError, ValueError, RecursionError) as exc:  # ValueError covers JSONDecodeError
         detail = "nested too deeply" if isinstance(exc, RecursionError) else f"{exc.__class__.__name__}: {exc}"
         raise InputError(f"not a valid {what} ({str(detail)[:160]})", path) from None
-    if not isinstance(data, dict):
+    if not isinstance(obj, dict):
         raise InputError(f"{what} must hold a JSON object", path)
-    return data
+    return obj
 
 
 def typed(d: dict, key: str, kind, path, what: str | None = None, default=None):

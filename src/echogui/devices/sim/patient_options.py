@@ -10,10 +10,8 @@ aim, end shifts, offsets, tilts, speed, clearance) then override parts of it.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import replace
-from pathlib import Path
 
 from echogui.core.errors import InputError
 
@@ -81,29 +79,22 @@ def parse_arm(text: str, flag: str):
 
 
 def _read_spec(text: str):
+    from echogui.core.io import parse_json, read_json
     from echogui.devices.sim.patient import PatientSpec
     from echogui.devices.sim.sweep_aim import SweepSpec
 
     where = "--patient-json"
-    if text.lstrip().startswith("{"):
-        raw = text
+    if text.lstrip().startswith("{"):  # the one JSON reader's checks: huge ints, deep nesting
+        d = parse_json(text, "patient spec (--patient-json)")
     else:
-        path = Path(text)
-        if not path.is_file():
-            raise InputError("no such patient spec file", path)
-        raw, where = path.read_text(encoding="utf-8"), str(path)
-    try:
-        d = json.loads(raw)
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{where}: not valid JSON ({exc})") from None
-    if not isinstance(d, dict):
-        raise InputError(f"{where}: a patient spec must be a JSON object")
+        d = read_json(text, "patient spec file")
+        where = text
     sweep = d.get("sweep_spec")
     d = d.get("patient_spec", d)
     try:
         return PatientSpec.from_json(d), (SweepSpec.from_json(sweep) if isinstance(sweep, dict) else None)
-    except ValueError as exc:
-        raise InputError(f"{where}: {exc}") from None
+    except (ValueError, TypeError, KeyError, AttributeError) as exc:  # a field of the wrong kind
+        raise InputError(f"{where}: not a valid patient spec ({type(exc).__name__}: {exc})"[:300]) from None
 
 
 def patient_from_args(args, phantom: str | None, sweeps: bool):
