@@ -115,6 +115,32 @@ def test_live_points_are_the_reconstruction_of_their_block(captures):
     assert np.allclose(shown, full.points[inside], atol=1e-4)
 
 
+def test_live_points_leave_out_a_gap_in_the_robot_stream_and_never_stop_the_sweep(captures):
+    """A loaded host that skipped 0.14 s of robot states under most of a block: the view shows
+    the rest of the block (the gap check of the saved capture is the reconstruction's)."""
+    _, _, sweeps, truth = captures
+    t_r = sweeps["robot_t"]
+    k = slice(4000, 6000)
+    t_b = sweeps["lidar_t"][k]
+    hole = (t_r > t_b[0] + 0.1 * (t_b[-1] - t_b[0])) & (t_r < t_b[0] + 0.1 * (t_b[-1] - t_b[0]) + 0.14)
+    history = PoseHistory()
+    history.extend(t_r[~hole], np.array([T_to_pose_vector(T) for T in sweeps["robot_tcp_poses"][~hole]]))
+
+    class RobotAtRest:
+        def __init__(self, h):
+            self.history = h
+
+        def state(self):
+            raise AssertionError("not needed while the history covers the block")
+
+    block = SampleBlock(t_b, sweeps["angle_deg"][k], sweeps["range_m"][k], sweeps["quality"][k], np.zeros(2000, bool))
+    T_C_L = np.asarray(truth["T_C_L"])
+    shown = live_points(block, RobotAtRest(history), T_C_L)
+    full = reconstruct(sweeps, T_C_L)
+    inside = (full.t >= t_b.min()) & (full.t <= t_b.max())
+    assert 0 < len(shown) < inside.sum()
+
+
 def test_precontact_pose_is_the_estimates_or_the_normal_backed_off():
     T = make_T(np.diag([1.0, -1.0, -1.0]), [0.1, 0.2, 0.3])
     pose = {"probe_point_m": [0.1, 0.2, 0.3], "probe_normal": [0.0, 0.0, 2.0], "probe_pose": T.tolist()}

@@ -63,10 +63,16 @@ def plan_sweeps(devices: DeviceSet, T_C_L: np.ndarray, *, clearance_m: float, sp
     return PlannedSweeps(list(paths), verdicts, approved)
 
 
+_LIVE = ReconstructionParams(max_gap_fraction=1.0)  # for display: drop the samples in gaps, never refuse
+
+
 def live_points(block: SampleBlock, robot: Robot, T_C_L: np.ndarray) -> np.ndarray:
     """A LiDAR block mapped into {B} for display, by core.reconstruction with the robot's poses
     around it (the reconstruction proper is made from the saved capture afterwards). Before
-    the robot has streamed two poses around the block, its current pose stands for all."""
+    the robot has streamed two poses around the block, its current pose stands for all.
+    Samples in a gap of the robot stream are left out, however many: a block is a tenth of a
+    second, one late tick of a loaded host is most of it, and the view is no reason to stop a
+    sweep (the saved capture's reconstruction judges the gaps)."""
     t = np.asarray(block.t, float)
     if not len(t):
         return np.empty((0, 3))
@@ -77,7 +83,7 @@ def live_points(block: SampleBlock, robot: Robot, T_C_L: np.ndarray) -> np.ndarr
     capture = SweepCapture(robot_t=np.asarray(t_s, float), robot_tcp_poses=np.asarray(T_s, float), lidar_t=t,
                            angle_deg=block.angle_deg, range_m=block.range_m, quality=block.quality,
                            sweep_index=np.zeros(len(t), np.int8))
-    return reconstruct(capture, np.asarray(T_C_L, float)).points
+    return reconstruct(capture, np.asarray(T_C_L, float), _LIVE).points
 
 
 def run_sweeps(devices: DeviceSet, session: Session, paths: list[planning.SweepPath], T_C_L: np.ndarray, *,
