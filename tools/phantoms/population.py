@@ -21,6 +21,9 @@ import numpy as np
 from .mpfb import Assets, Macro
 
 FAMILY_SEEDS = {"tune": 1010, "validate": 2020, "test": 3030}
+# Bodies the estimator's chest shape model is built from (tools/make_shape_model.py): drawn the
+# same way with their own seed, never simulated as patients, never in a benchmark family.
+MODEL_FAMILY_SEEDS = {"train": 4040}
 BODIES_PER_FAMILY = 10
 # Balanced sexes: 4 female, 4 male, 2 intermediate per family of 10.
 SEX_PLAN = ("female", "male", "intermediate", "female", "male", "female", "male", "intermediate", "female", "male")
@@ -98,16 +101,20 @@ def _strata(rng: np.random.Generator, n: int, lo: float, hi: float) -> np.ndarra
     return edges[rng.permutation(n)]
 
 
+def _seed(family: str) -> int:
+    return FAMILY_SEEDS[family] if family in FAMILY_SEEDS else MODEL_FAMILY_SEEDS[family]
+
+
 def draw_family(family: str, n: int = BODIES_PER_FAMILY) -> list[tuple[int, np.ndarray, np.ndarray]]:
     """Per body: (index, its (muscle, weight) stratum values) - drawn once per family."""
-    rng = np.random.default_rng([FAMILY_SEEDS[family], 999])
+    rng = np.random.default_rng([_seed(family), 999])
     muscle = _strata(rng, n, *BUILD_RANGE)
     weight = _strata(rng, n, *BUILD_RANGE)
     return [(i, muscle[i], weight[i]) for i in range(n)]
 
 
 def draw_body(family: str, index: int, muscle: float, weight: float, attempt: int) -> PopulationBody:
-    rng = np.random.default_rng([FAMILY_SEEDS[family], index, attempt])
+    rng = np.random.default_rng([_seed(family), index, attempt])
     sex = SEX_PLAN[index % len(SEX_PLAN)]
     gender = float(rng.uniform(*GENDER_RANGE[sex]))
     # A re-draw keeps the body's place in the family's build spread, a little jittered.

@@ -93,7 +93,7 @@ def estimate(points: np.ndarray, params: EstimateParams = EstimateParams(),
         if params.method not in METHODS:
             raise InputError(f"method must be one of {', '.join(repr(m) for m in METHODS)}, not {params.method!r}")
         reg_params = replace(reg_params, method=params.method)
-    if reg_params.method in ("ours", "multiatlas"):
+    if reg_params.method == "multiatlas":
         # The atlases do not depend on the scan: build them on the second core meanwhile.
         from echogui.core.registration.multiatlas import prefetch
 
@@ -110,7 +110,7 @@ def estimate(points: np.ndarray, params: EstimateParams = EstimateParams(),
     t0 = time.perf_counter()
     c0 = time.process_time()
     reg = register(pre.points, pre.normals, params.template, reg_params, params.head_axis,
-                   params.anterior_axis, templates=templates)
+                   params.anterior_axis, templates=templates, bed_plane=pre.bed_plane)
     timings["registration_s"] = time.perf_counter() - t0
     timings["registration_cpu_s"] = time.process_time() - c0
     timings.update({f"registration.{k}": v for k, v in reg.info.get("timings_s", {}).items()})

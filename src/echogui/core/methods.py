@@ -5,7 +5,8 @@ the registry so that building the command line's parser imports no numerical lib
 from __future__ import annotations
 
 SUMMARIES = {
-    "ours": "multiatlas, then a statistical shape model of the shipped bodies fitted to the scan carries the PMI",
+    "ours": "a statistical chest shape model (80 MakeHuman bodies, each also deformed) fitted to the trunk the scan "
+            "shows, from starts its own geometry gives; the fitted model carries the PMI",
     "multiatlas": "every shipped body and both templates as annotated atlases, several starts each in the "
                   "patient frame, the best fits' points fused",
     "template": "one chest template, patient-frame init, flip rejection, robust scaled and affine fit",

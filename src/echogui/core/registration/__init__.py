@@ -30,7 +30,8 @@ from echogui.core.methods import SUMMARIES
 from echogui.core.registration.atlas_method import register_atlas
 from echogui.core.registration.context import ScanContext
 from echogui.core.registration.cpd import cpd_nonrigid
-from echogui.core.registration.ours import register_atlases
+from echogui.core.registration.multiatlas import register_multiatlas
+from echogui.core.registration.ours import register_ours
 from echogui.core.registration.paper import register_paper
 from echogui.core.registration.params import (AffineParams, AtlasParams, CPDParams, FitParams, MultiStartParams,
                                               PaperParams, RegistrationParams, TemplateParams)
@@ -59,15 +60,13 @@ def _per_template(fn, label):
     return run
 
 
-def _atlases(with_shape_model):
-    def run(template, cands, ctx, params):
-        r = register_atlases(template, cands, ctx, params, with_shape_model)
-        if r is not None:
-            return r
-        best = _per_template(register_template, "template")(template, cands, ctx, params)
-        best.info["fallback"] = "no atlas available: the patient-frame template fit instead"
-        return best
-    return run
+def _multiatlas(template, cands, ctx, params):
+    r = register_multiatlas(template, cands, ctx, params)
+    if r is not None:
+        return r
+    best = _per_template(register_template, "template")(template, cands, ctx, params)
+    best.info["fallback"] = "no atlas available: the patient-frame template fit instead"
+    return best
 
 
 def _atlas(template, cands, ctx, params):
@@ -75,18 +74,21 @@ def _atlas(template, cands, ctx, params):
     return register_atlas(best, ctx, params, cands)
 
 
-_RUN = {"ours": _atlases(True), "multiatlas": _atlases(False),
+_RUN = {"ours": register_ours,
+        "multiatlas": _multiatlas,
         "template": _per_template(register_template, "template"), "atlas": _atlas,
         "paper": _per_template(register_paper, "paper")}
 METHODS: dict[str, Method] = {name: Method(_RUN[name], line) for name, line in SUMMARIES.items()}
 
 
 def register(points, normals, template, params: RegistrationParams = RegistrationParams(), head_axis="+y",
-             anterior_axis="+z", templates: dict | None = None) -> RegistrationResult:
+             anterior_axis="+z", templates: dict | None = None, bed_plane=None) -> RegistrationResult:
     """Register a template (or the better of several) to the preprocessed cloud.
 
     ``template`` is a Template-like object (``points``, ``p_T``, ``n_T``) or, with
-    ``templates={'male': T1, 'female': T2}``, the name 'male' / 'female' / 'auto'."""
+    ``templates={'male': T1, 'female': T2}``, the name 'male' / 'female' / 'auto'.
+    ``bed_plane`` (a, b, c, d; normal toward anterior) is preprocessing's bed, which 'ours'
+    measures the trunk's height from (None: estimated from the cloud)."""
     import open3d as o3d
 
     if params.method not in METHODS:
@@ -100,7 +102,7 @@ def register(points, normals, template, params: RegistrationParams = Registratio
     anterior = parse_axis(anterior_axis)
     if abs(head @ anterior) > 1e-9:
         raise ValueError("head and anterior axes must be perpendicular")
-    ctx = ScanContext.build(points, normals, head, anterior, params)
+    ctx = ScanContext.build(points, normals, head, anterior, params, bed_plane)
     # One thread: Open3D's parallel reductions (FGR, ICP, FPFH) otherwise differ in the last
     # bits from run to run, and the scale loop can then branch differently.
     o3d.utility.set_max_threads(1)

@@ -20,15 +20,17 @@ class ScanContext:
     anterior: np.ndarray          # unit anterior axis in {B}
     points: np.ndarray            # the preprocessed cloud as given (full resolution)
     normals: np.ndarray | None    # its normals, if given
+    bed_plane: np.ndarray | None = None  # preprocessing's bed (a, b, c, d), normal toward anterior
     _fpfh: object = field(default=None, repr=False)
     _start: dict = field(default_factory=dict, repr=False)
 
     @classmethod
-    def build(cls, points, normals, head, anterior, params: RegistrationParams) -> "ScanContext":
+    def build(cls, points, normals, head, anterior, params: RegistrationParams, bed_plane=None) -> "ScanContext":
         scan = tb.with_normals(points, params.fit.voxel_m, params.fit.normal_radius_m, anterior)
         scan_pts = np.asarray(scan.points)
         return cls(scan=scan, scan_pts=scan_pts, tree=cKDTree(scan_pts), head=head, anterior=anterior,
-                   points=points, normals=normals)
+                   points=points, normals=normals,
+                   bed_plane=None if bed_plane is None else np.asarray(bed_plane, float))
 
     def fpfh(self, radius_m):
         """The scan's FPFH features (computed once)."""
@@ -45,6 +47,16 @@ class ScanContext:
                 ss.normals = type(ss.normals)(n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12))
             self._start[voxel_m] = (ss, np.asarray(ss.points))
         return self._start[voxel_m]
+
+    def coarse_surface(self, voxel_m):
+        """(points, unit normals) of the surface at `voxel_m` (memoised): the coarse start search."""
+        key = ("surface", voxel_m)
+        if key not in self._start:
+            pts, nrm, _ = self.surface()
+            c = tb.pcd(pts, nrm).voxel_down_sample(voxel_m)
+            n = np.asarray(c.normals)
+            self._start[key] = (np.asarray(c.points), n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12))
+        return self._start[key]
 
     def surface(self):
         """(points, normals, tree) for fits that want the full-resolution surface: the given

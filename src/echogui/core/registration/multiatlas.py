@@ -27,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from echogui.core.atlas import load_atlases, members, sex_of
+from echogui.core.atlas import load_atlases, members, sex_of, template_atlas
+from echogui.core.errors import InputError
 from echogui.core.registration import toolbox as tb
 from echogui.core.registration.atlas_fit import fuse, refine_fit
 from echogui.core.registration.context import ScanContext
@@ -193,3 +194,17 @@ def register_multistart(ctx: ScanContext, params: RegistrationParams, atlases: d
     return RegistrationResult(T_B_template=best["T_sim"], scale=best["scale"], fitness=f, inlier_rmse_m=rmse,
                               converged=converged, reason=reason, attempts=attempts, template_point_B=p,
                               aligned_points=aligned, template=sex, method="multiatlas", info=info)
+
+
+def register_multiatlas(template, cands: dict, ctx: ScanContext, params: RegistrationParams) -> RegistrationResult | None:
+    """'multiatlas': the shipped phantoms (and the templates, as members) as atlases. None: no
+    (readable) phantom set, so the caller falls back to the template fit. `template`
+    'male'/'female' keeps the atlas members of that sex (intermediate bodies belong to both)."""
+    sexes = () if template == "auto" or not isinstance(template, str) else (template, "intermediate")
+    try:
+        atlases = prepare(params)
+    except (OSError, InputError):
+        return None
+    if params.multistart.templates_as_atlases:  # the templates are annotated bodies too
+        atlases = {**atlases, **{f"template:{n}": template_atlas(n, t) for n, t in cands.items()}}
+    return register_multistart(ctx, params, atlases, sexes)

@@ -1,82 +1,224 @@
-"""'ours' (the default) and 'multiatlas': the multi-start multi-atlas fit (multiatlas.py),
-then, for 'ours', the statistical chest shape model (core/shape_model.py) fitted from the
-best atlas's pose and shape; its PMI replaces the fused atlas point (a failed fit, or one
-more than ``max_shift_m`` from the atlas point, leaves that point; ``info['shape_model']``
-says which and why). Without a phantom set the patient-frame template fit stands in
-(recorded in ``info['fallback']``)."""
+"""'ours' (the default): the chest shape model (core/shape_model.py) fitted to the trunk the
+scan shows, from starts the scan's own geometry gives.
+
+1. The trunk (registration/torso.py): midline and yaw, the chest's height above the bed, its
+   extent along the head axis. Nothing about where the sweeps were aimed is assumed.
+2. Starts: the model's mean chest laid on the bed plane, its midline on the trunk's, turned
+   by the yaw, at head-axis positions every ``start_step_m`` along the trunk and at lateral
+   offsets; each refined by a rigid fit of the mean shape on a coarse copy of the scan and
+   scored by the model's truncated distance to the scan.
+3. The best ``refine`` distinct starts get the full fit (pose and shape, occluders in front of
+   the skin left out); the lowest score wins.
+4. The PMI is the fitted model's; ``probe_pose`` puts it on the scan.
+"""
 
 from __future__ import annotations
 
 import time
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from echogui.core import shape_model as sm
-from echogui.core.atlas import members, template_atlas
-from echogui.core.errors import InputError
-from echogui.core.registration import multiatlas
+from echogui.core.registration import toolbox as tb
 from echogui.core.registration.context import ScanContext
 from echogui.core.registration.params import RegistrationParams
-from echogui.core.registration.result import RegistrationResult
+from echogui.core.registration.result import Attempt, RegistrationResult
+from echogui.core.registration.torso import TorsoError, find_torso
 
 
 def sexes_for(template) -> tuple:
-    """'male'/'female' keeps the atlas members of that sex (intermediate bodies belong to
-    both); 'auto' (or a Template object) keeps all."""
+    """'male'/'female' keeps the members of that sex (intermediate bodies belong to both);
+    'auto' (or a Template object) keeps all."""
     return () if template == "auto" or not isinstance(template, str) else (template, "intermediate")
 
 
-def register_atlases(template, cands: dict, ctx: ScanContext, params: RegistrationParams,
-                     with_shape_model: bool) -> RegistrationResult | None:
-    """None: no (readable) phantom set, so the caller falls back to the template fit."""
-    sexes = sexes_for(template)
+def _pose(frame, vc: float, height_m: float, lateral: float = 0.0) -> np.ndarray:
+    """Model (chest-centred {P} axes) -> {B}: its centre on the trunk's midline at head
+    coordinate vc, `height_m` above the bed, its y along the trunk's head direction."""
+    b = frame.midline_b
+    s = np.sqrt(1.0 + b * b)
+    head = (frame.head + b * frame.left) / s
+    left = (frame.left - b * frame.head) / s
+    T = np.eye(4)
+    T[:3, :3] = np.stack([left, head, frame.anterior], axis=1)
+    T[:3, 3] = (frame.left * (frame.lateral_at(vc) + lateral * s) + frame.head * vc
+                + frame.anterior * (frame.bed_offset_m + height_m))
+    return T
+
+
+class _Footprint:
+    """The model chest's outline seen along its anterior axis ({P} x, y; 1 cm cells, eroded by
+    one), so that the score is two-sided: scan points inside the outline must lie on the
+    model too (or in front of it: occluders), or a chest model slides along the trunk onto
+    the neck or the abdomen at no cost."""
+
+    def __init__(self, xy, cell=0.01):
+        self.cell = cell
+        self.lo = xy.min(axis=0) - cell
+        ij = np.floor((xy - self.lo) / cell).astype(int)
+        occ = np.zeros(tuple(ij.max(axis=0) + 2), bool)
+        occ[ij[:, 0], ij[:, 1]] = True
+        er = occ.copy()
+        er[1:, :] &= occ[:-1, :]
+        er[:-1, :] &= occ[1:, :]
+        er[:, 1:] &= occ[:, :-1]
+        er[:, :-1] &= occ[:, 1:]
+        self.occ = er
+
+    def inside(self, xy):
+        ij = np.floor((xy - self.lo) / self.cell).astype(int)
+        ok = np.all((ij >= 0) & (ij < np.array(self.occ.shape)), axis=1)
+        ok[ok] = self.occ[ij[ok, 0], ij[ok, 1]]
+        return ok
+
+
+def _score(Y, T, footprint, pts, nrm, tree, cap, occlusion_m) -> float:
+    """Two-sided truncated rms point-to-plane distance (m, on the scan's normals): the model's
+    vertices to the scan, and the scan's points inside the model's outline to the model
+    (occluders, in front of it by more than `occlusion_m`, left out); no partner within `cap`
+    counts as `cap`."""
+    d, j = tree.query(Y, distance_upper_bound=cap)
+    ok = np.isfinite(d)
+    r1 = np.full(len(Y), cap)
+    r1[ok] = np.minimum(np.abs(np.einsum("ij,ij->i", nrm[j[ok]], Y[ok] - pts[j[ok]])), cap)
+    q = (pts - T[:3, 3]) @ T[:3, :3]           # scan into the fitted model frame
+    inside = footprint.inside(q[:, :2])
+    if inside.sum() < 20:
+        return float(np.sqrt(np.mean(r1 ** 2) + cap ** 2))
+    pi, ni = pts[inside], nrm[inside]
+    d2, j2 = cKDTree(Y).query(pi, distance_upper_bound=cap)
+    ok2 = np.isfinite(d2)
+    r2 = np.full(len(pi), cap)
+    r2[ok2] = np.einsum("ij,ij->i", ni[ok2], pi[ok2] - Y[j2[ok2]])
+    seen = ~(ok2 & (r2 > occlusion_m))
+    r2 = np.minimum(np.abs(r2[seen]), cap)
+    return float(np.sqrt(np.mean(r1 ** 2) + (np.mean(r2 ** 2) if len(r2) else cap ** 2)))
+
+
+def _plausible(T, frame, op, heights) -> str:
+    """Why a fitted pose cannot be this patient lying on this bed ('' when it can): tilted off
+    the bed, or its chest centre lower or higher above the bed than any member's allows."""
+    z = T[:3, 2]
+    tilt = np.degrees(np.arccos(np.clip(z @ frame.anterior, -1.0, 1.0)))
+    if tilt > op.max_tilt_deg:
+        return f"tilted {tilt:.0f} deg off the bed"
+    h = float(T[:3, 3] @ frame.anterior) - frame.bed_offset_m
+    if not (heights[0] - op.height_margin_m <= h <= heights[1] + op.height_margin_m):
+        return f"its chest centre {h * 100:.0f} cm above the bed"
+    return ""
+
+
+def register_ours(template, cands, ctx: ScanContext, params: RegistrationParams) -> RegistrationResult:
+    op, sp = params.ours, params.shape_model
+    t_start = time.perf_counter()
+    attempts: list[Attempt] = []
+    tm = {}
+    pts, nrm, tree = ctx.surface()
+    tree = tree or cKDTree(pts)
     try:
-        atlases = multiatlas.prepare(params)
-    except (OSError, InputError):
-        return None
-    if params.multistart.templates_as_atlases:  # the templates are annotated bodies too
-        atlases = {**atlases, **{f"template:{n}": template_atlas(n, t) for n, t in cands.items()}}
-    r = multiatlas.register_multistart(ctx, params, atlases, sexes)
-    if r is not None and with_shape_model:
-        r.method = "ours"
-        shape_model_point(r, members(atlases, params.excluded(), sexes), ctx, params)
-    return r
-
-
-def shape_model_point(r: RegistrationResult, bodies: dict, ctx: ScanContext, params: RegistrationParams) -> None:
-    """The shape model over the same members (leave-one-out and sex as the atlases), fitted
-    from the best atlas's pose and its own coefficients, replaces the fused atlas point. Any
-    failure, or a point implausibly far from the atlases' (``max_shift_m``), leaves the
-    multi-atlas point in place with the reason in ``info['shape_model']``."""
+        frame = find_torso(pts, ctx.head, ctx.anterior, ctx.bed_plane)
+    except TorsoError as exc:
+        return _failed(ctx, f"no trunk found on the scan: {exc}", attempts)
+    tm["torso_s"] = time.perf_counter() - t_start
+    model = sm.chest_model(sp, exclude=params.excluded(), sexes=sexes_for(template))
+    footprint = _Footprint(model.mean[:, :2])
+    # 2. starts along the trunk, coarse rigid fits of the mean shape
     t0 = time.perf_counter()
-    sp = params.shape_model
-    info = {"used": False, "multiatlas_point_B": r.template_point_B}
-    model = sm.build(bodies, sp)
-    if model is None:
-        info["reason"] = f"fewer than {sp.min_members} bodies with a mesh"
-    elif "best_atlas" not in r.info:
-        info["reason"] = "no atlas fit to start from"
-    else:
-        info["members"] = list(model.members)
-        best = bodies[r.info["best_atlas"]]
-        # a template starts from the shape of the body it was cut from (its source phantom)
-        body = (best.meta.get("source_phantoms") or [best.name])[0] if best.meta.get("template") else best.name
-        b0 = model.coefficients.get(body)  # None (the mean body) for a body outside the model
-        pts, nrm, tree = ctx.surface()
+    coarse_pts, coarse_nrm = ctx.coarse_surface(op.coarse_voxel_m)
+    coarse_tree = cKDTree(coarse_pts)
+    height = float(np.median(model.centre_P[:, 2]))
+    heights = (float(model.centre_P[:, 2].min()), float(model.centre_P[:, 2].max()))
+    coarse_model = model.truncated(op.coarse_modes)
+    lo, hi = frame.head_range_m
+    centres = np.arange(lo + op.start_margin_m, hi - op.start_margin_m + 1e-9, op.start_step_m)
+    if len(centres) == 0:
+        centres = np.array([0.5 * (lo + hi)])
+    scored = []
+    for vc in centres:
+        for lat in op.lateral_offsets_m:
+            T0 = _pose(frame, vc, height, lat)
+            try:
+                f = sm.fit(coarse_model, coarse_pts, coarse_nrm, T0, None, sp, tree=coarse_tree,
+                           rigid_only=op.coarse_modes == 0, iterations=op.coarse_iterations,
+                           distance_start_m=op.coarse_distance_m)
+            except sm.FitError as exc:
+                attempts.append(Attempt("model", "start", 1.0, 0.0, float("nan"),
+                                        f"chest at {vc * 100:+.0f} cm, lateral {lat * 100:+.0f} cm: {exc}"))
+                continue
+            why = _plausible(f.T_B_P, frame, op, heights)
+            s = _score(f.vertices_B, f.T_B_P, footprint, coarse_pts, coarse_nrm, coarse_tree, op.score_cap_m,
+                       sp.occlusion_m)
+            attempts.append(Attempt("model", "start", 1.0, f.coverage, f.rms_m,
+                                    f"chest at {vc * 100:+.0f} cm, lateral {lat * 100:+.0f} cm: score {s * 1000:.1f} mm"
+                                    + (f"; rejected: {why}" if why else "")))
+            if not why:
+                scored.append((s, vc, lat, f.T_B_P))
+    tm["starts_s"] = time.perf_counter() - t0
+    if not scored:
+        return _failed(ctx, "the chest model could not be placed on the trunk", attempts, frame)
+    scored.sort(key=lambda x: x[0])
+    chosen = []
+    for s, vc, lat, T in scored:
+        if all(np.linalg.norm(T[:3, 3] - c[3][:3, 3]) > op.distinct_m for c in chosen):
+            chosen.append((s, vc, lat, T))
+        if len(chosen) >= op.refine:
+            break
+    # 3. the stiff model (few directions) decides where the chest is; the full model then
+    # explains its shape, held near that pose: a flexible model fits a chest almost anywhere
+    # along the trunk (measured: it made a 9 cm slide score better than the right place)
+    t0 = time.perf_counter()
+    stiff = model.truncated(op.locate_modes)
+    located = []
+    for s0, vc, lat, T in chosen:
         try:
-            f = sm.fit(model, pts, nrm, r.T_B_template, b0, sp, tree=tree)
+            f = sm.fit(stiff, pts, nrm, T, None, sp, tree=tree)
         except sm.FitError as exc:
-            info["reason"] = str(exc)
+            attempts.append(Attempt("model", "locate", 1.0, 0.0, float("nan"), f"from chest at {vc * 100:+.0f} cm: {exc}"))
+            continue
+        why = _plausible(f.T_B_P, frame, op, heights)
+        s = _score(f.vertices_B, f.T_B_P, footprint, pts, nrm, tree, op.score_cap_m, sp.occlusion_m)
+        attempts.append(Attempt("model", "locate", 1.0, f.coverage, f.rms_m,
+                                f"from chest at {vc * 100:+.0f} cm: score {s * 1000:.1f} mm"
+                                + (f"; rejected: {why}" if why else "")))
+        if not why:
+            located.append((s, f, vc))
+    fits = []
+    if located:
+        located.sort(key=lambda x: x[0])
+        s_loc, f_loc, vc = located[0]
+        try:
+            f = sm.fit(model, pts, nrm, f_loc.T_B_P, np.r_[f_loc.coefficients, np.zeros(len(model.sd) - len(stiff.sd))],
+                       sp, tree=tree, pose_prior=(f_loc.T_B_P, op.pose_sigma_m, np.radians(op.pose_sigma_deg)))
+        except sm.FitError as exc:
+            attempts.append(Attempt("model", "fit", 1.0, 0.0, float("nan"), f"shape: {exc}"))
         else:
-            shift = float(np.linalg.norm(f.point_B - r.template_point_B))
-            info.update(start=body, coefficients=f.coefficients, n_pairs=f.n_pairs, rms_m=f.rms_m,
-                        shift_m=shift, T_B_P=f.T_B_P, vertices_B=f.vertices_B)
-            if shift > sp.max_shift_m:
-                info["reason"] = (f"the model's point is {shift * 1000:.0f} mm from the atlases' "
-                                  f"(> {sp.max_shift_m * 1000:.0f}): kept the atlases'")
-            else:
-                info["used"] = True
-                r.template_point_B = f.point_B
-    info["elapsed_s"] = time.perf_counter() - t0
-    r.info["shape_model"] = info
-    r.info.setdefault("timings_s", {})["shape_model_s"] = info["elapsed_s"]
+            s = _score(f.vertices_B, f.T_B_P, footprint, pts, nrm, tree, op.score_cap_m, sp.occlusion_m)
+            attempts.append(Attempt("model", "fit", 1.0, f.coverage, f.rms_m, f"shape: score {s * 1000:.1f} mm"))
+            fits.append((s_loc, f, vc))
+    tm["fit_s"] = time.perf_counter() - t0
+    if not fits:
+        return _failed(ctx, "the chest model fit failed from every start", attempts, frame)
+    fits.sort(key=lambda x: x[0])
+    score, best, vc = fits[0]
+    gender = model.gender(best.coefficients)
+    sex = "male" if gender >= 0.5 else "female"
+    f_icp, rmse = tb.fitness(best.vertices_B, ctx.tree, params.fit.icp_distance_m)
+    info = {"torso": {"midline_a_m": frame.midline_a_m, "yaw_deg": float(np.degrees(frame.yaw_rad)),
+                      "top_m": frame.top_m, "head_range_m": list(frame.head_range_m), "width_m": frame.width_m},
+            "shape_model": {"used": True, "members": len(model.members), "modes": len(model.sd),
+                            "coefficients": best.coefficients, "rms_m": best.rms_m, "coverage": best.coverage,
+                            "cost": best.cost, "T_B_P": best.T_B_P, "vertices_B": best.vertices_B,
+                            "pmi_cov_B": best.pmi_cov_B, "n_pairs": best.n_pairs},
+            "score_m": score, "scores_m": [x[0] for x in located], "fit_points_B": [x[1].point_B for x in located],
+            "gender": gender, "timings_s": tm, "selection_cost_m": score}
+    tm["total_s"] = time.perf_counter() - t_start
+    return RegistrationResult(T_B_template=best.T_B_P, scale=1.0, fitness=f_icp, inlier_rmse_m=rmse, converged=True,
+                              reason="", attempts=attempts, template_point_B=best.point_B,
+                              aligned_points=best.vertices_B, template=sex, method="ours", info=info)
+
+
+def _failed(ctx, reason, attempts, frame=None) -> RegistrationResult:
+    p = np.median(ctx.scan_pts, axis=0)
+    return RegistrationResult(np.eye(4), 1.0, 0.0, float("inf"), False, reason, attempts, p, np.zeros((0, 3)),
+                              template="male", method="ours", info={"selection_cost_m": float("inf")})

@@ -112,6 +112,27 @@ class MultiStartParams:
 
 
 @dataclass(frozen=True)
+class OursParams:
+    """'ours': the chest shape model from starts along the trunk (registration/ours.py)."""
+
+    coarse_voxel_m: float = 0.010         # the scan copy the starts are searched on
+    start_step_m: float = 0.03            # chest-centre positions along the trunk
+    start_margin_m: float = 0.06          # from the trunk's ends
+    lateral_offsets_m: tuple = (-0.02, 0.0, 0.02)
+    coarse_iterations: int = 10
+    coarse_distance_m: float = 0.06
+    score_cap_m: float = 0.015            # truncation of the model-to-scan distance in the score
+    distinct_m: float = 0.025             # refined starts at least this far apart
+    refine: int = 3                       # starts given the full fit
+    max_tilt_deg: float = 20.0            # a fit's {P} z this far off the anterior axis: not lying on the bed
+    height_margin_m: float = 0.04         # chest centre this far beyond the members' heights above the bed
+    coarse_modes: int = 6                 # shape directions free in the start search (0: rigid)
+    locate_modes: int = 10                # ... in the fit that decides where the chest is
+    pose_sigma_m: float = 0.015           # the full shape fit held this near the located pose
+    pose_sigma_deg: float = 3.0
+
+
+@dataclass(frozen=True)
 class RegistrationParams:
     method: str = "ours"                 # a name of registration.METHODS
     atlas_exclude: tuple = ()            # bodies no atlas or shape model may use: leave-one-out
@@ -123,6 +144,7 @@ class RegistrationParams:
     atlas: AtlasParams = field(default_factory=AtlasParams)
     multistart: MultiStartParams = field(default_factory=MultiStartParams)
     shape_model: ShapeModelParams = field(default_factory=ShapeModelParams)
+    ours: OursParams = field(default_factory=OursParams)
 
     def excluded(self) -> tuple:
         """atlas_exclude as a tuple of names (a single name is accepted)."""
