@@ -6,7 +6,7 @@ sweeps, CAPTURE.truth.ply) beside them. See echogui.devices.sim.capture.
 
 from __future__ import annotations
 
-from echogui.cli._patient import add_patient_arguments, patient_from_args
+from echogui.devices.sim.patient_options import add_patient_arguments, patient_from_args
 
 HELP = "write a simulated calibration or sweep capture (contract .npz) with its ground truth"
 

@@ -30,6 +30,7 @@ import numpy as np
 
 from echogui.core import io
 from echogui.core.errors import InputError
+from echogui.core.sweep_capture import SweepCapture
 
 FORMAT = "echogui-session"
 VERSION = 1
@@ -80,7 +81,18 @@ class Session:
         while path.exists():
             k += 1
             path = parent / f"{base}-{k}"
-        path.mkdir()
+        return cls.create_at(path, name, meta)
+
+    @classmethod
+    def create_at(cls, path: str | Path, name: str | None = None, meta: dict | None = None) -> "Session":
+        """A new session in the folder `path`, which must not exist yet or be empty
+        (InputError otherwise: an existing examination is never written into)."""
+        path = Path(path)
+        if path.exists() and (not path.is_dir() or any(path.iterdir())):
+            raise InputError("the session folder exists and is not empty", path)
+        if not path.parent.is_dir():
+            raise InputError("the folder for the session does not exist", path.parent)
+        path.mkdir(exist_ok=True)
         from echogui import __version__
 
         manifest = {
@@ -148,8 +160,8 @@ class Session:
     def load_calibration_capture(self) -> dict:
         return io.load_calibration_capture(self.file("calibration_capture"))
 
-    def load_sweeps(self) -> dict:
-        return io.load_sweep_capture(self.file("sweeps"))
+    def load_sweeps(self) -> SweepCapture:
+        return SweepCapture.from_arrays(io.load_sweep_capture(self.file("sweeps")))
 
     def load_calibration(self):
         from echogui.core.calibration import load_calibration
@@ -175,7 +187,7 @@ class Session:
     def save_calibration_capture(self, arrays: dict) -> Path:
         return self._save_npz("calibration_capture", arrays)
 
-    def save_sweep_capture(self, arrays: dict, complete: bool = True) -> Path:
+    def save_sweep_capture(self, arrays: SweepCapture | dict, complete: bool = True) -> Path:
         """Called repeatedly while sweeping (incremental saves) and once at the end; an
         aborted sweep stays on disk marked `complete: false`."""
         return self._save_npz("sweeps", arrays, complete=bool(complete))

@@ -26,6 +26,7 @@ from scipy.spatial.transform import Rotation
 from echogui.core import planning
 from echogui.core.geometry import make_T, transform_points
 from echogui.core.io import save_npz_atomic, write_cloud_ply, write_json_atomic
+from echogui.core.sweep_capture import SweepCapture
 from echogui.devices.sim import mount
 from echogui.devices.sim.motion import plan_trajectory
 from echogui.devices.sim.scene import build_scene, patient_placement, standin_phantom
@@ -181,8 +182,8 @@ def simulate_calibration(opts: SimOptions = SimOptions()) -> tuple[dict, dict]:
     return arrays, truth
 
 
-def simulate_sweeps(opts: SimOptions = SimOptions()) -> tuple[dict, dict]:
-    """-> (contract sweep capture arrays, truth dict). The truth dict carries the noise-free
+def simulate_sweeps(opts: SimOptions = SimOptions()) -> tuple[SweepCapture, dict]:
+    """-> (sweep capture, truth dict). The truth dict carries the noise-free
     front-surface points under the key `surface_points_B` (not written to JSON)."""
     board = true_board_T_B(opts)
     ph, T_B_P, scene, patient = _scene(opts, board)
@@ -222,10 +223,10 @@ def simulate_sweeps(opts: SimOptions = SimOptions()) -> tuple[dict, dict]:
     w0 = traj.segment(0)[0]
     w1 = traj.segment(len(paths) - 1)[1]
     rt, rT = traj.window(w0 - 0.05, w1 + 0.05 + max(opts.lidar_latency_s, 0.0))
-    arrays = {"robot_t": rt.copy(), "robot_tcp_poses": _reported(rT, opts, rng),
-              "lidar_t": np.concatenate(ts), "angle_deg": np.concatenate(ang),
-              "range_m": np.concatenate(rr), "quality": np.concatenate(qq).astype(np.uint8),
-              "sweep_index": np.concatenate(si)}
+    arrays = SweepCapture(robot_t=rt.copy(), robot_tcp_poses=_reported(rT, opts, rng),
+                          lidar_t=np.concatenate(ts), angle_deg=np.concatenate(ang),
+                          range_m=np.concatenate(rr), quality=np.concatenate(qq).astype(np.uint8),
+                          sweep_index=np.concatenate(si))
     truth = _truth_common(opts, "sweeps", ph, T_B_P, board)
     if patient is not None:
         truth = _patient_truth(truth, patient)

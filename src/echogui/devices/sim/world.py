@@ -222,7 +222,7 @@ def run(args) -> int:
     """Start, print the ready line, serve until a signal; raises InputError on bad options."""
     if not args.robot_host.startswith("127."):
         raise InputError(f"--robot-host must be a loopback address (127.x.y.z), got {args.robot_host!r}")
-    from echogui.cli._patient import patient_from_args
+    from echogui.devices.sim.patient_options import patient_from_args
 
     phantom = args.phantom
     patient, _, _ = patient_from_args(args, phantom, sweeps=False)
@@ -274,8 +274,7 @@ def run(args) -> int:
 
 
 def main(argv=None) -> int:
-    # The options are defined once, in the (import-light) command-line module.
-    from echogui.cli.sim import add_arguments
+    from echogui.devices.sim.options import add_arguments
 
     ap = argparse.ArgumentParser(prog="python -m echogui.devices.sim",
                                  description="The simulated world: UR5e controller + RPLIDAR C1 + ray-cast scene")

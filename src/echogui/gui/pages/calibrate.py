@@ -2,39 +2,19 @@
 
 from __future__ import annotations
 
-import datetime as dt
-from functools import partial
 from pathlib import Path
 
 import numpy as np
 from PySide6.QtCore import Slot
 from PySide6.QtWidgets import QCheckBox, QHBoxLayout, QProgressBar, QPushButton
 
-from echogui.gui import tasks
+from echogui.core.calibration import CalibrationResult, DiversityReport, load_calibration
+from echogui.core.planning import DEFAULT_LAYOUT
+from echogui.gui.workers import Step
+from echogui.workflow.calibrate import CalibrationRun, board_points_B, calibrate
+from echogui.workflow.report import calibration_age_text
 from echogui.gui.pages.base import Page, wrapped_label
 from echogui.gui.plots import CalibrationPlots
-from echogui.gui.session_controller import optional_import
-
-MODULES = {"calibration": "echogui.core.calibration", "pose planning": "echogui.core.planning",
-           "acquisition": "echogui.devices.acquisition"}
-
-
-def age_text(created_utc: str | None) -> str:
-    if not created_utc:
-        return "age unknown"
-    try:
-        t = dt.datetime.fromisoformat(str(created_utc).replace("Z", "+00:00"))
-    except ValueError:
-        return "age unknown"
-    if t.tzinfo is None:
-        t = t.replace(tzinfo=dt.timezone.utc)
-    s = max(0, int((dt.datetime.now(dt.timezone.utc) - t).total_seconds()))
-    if s < 3600:
-        return f"{s // 60} min old"
-    if s < 86400 * 2:
-        return f"{s // 3600} h {s % 3600 // 60} min old"
-    return f"{s // 86400} days old"
-
 
 class CalibratePage(Page):
     step = "calibrate"
@@ -74,11 +54,9 @@ class CalibratePage(Page):
         self.layout_.addWidget(self.report)
         self.pending = None  # a computed but not yet accepted result
         self.pending_board_points = None
-        self._runner = self.runner("calibrate")
-        self._runner.progress.connect(self._on_progress)
-        self._runner.finished.connect(self._on_finished)
-        self._runner.failed.connect(self._on_failed)
-        self._runner.cancelled.connect(self._on_cancelled)
+        self._runner = self.runner("calibrate",
+                                   progress=self._on_progress, finished=self._on_finished, failed=self._on_failed,
+                                   cancelled=self._on_cancelled)
         self.run_button.clicked.connect(self.start)
         self.cancel_button.clicked.connect(self.cancel)
         self.accept_button.clicked.connect(self.accept)
@@ -89,29 +67,18 @@ class CalibratePage(Page):
         controller.calibration_changed.connect(self._show_current)
         self._refresh()
 
-    def missing(self) -> list[str]:
-        return tasks.missing_modules(MODULES)
-
     @Slot()
     def _refresh(self, *_):
-        missing = self.missing()
-        self.show_unavailable(missing)
         c = self.controller
         busy = self.busy
-        self.run_button.setEnabled(c.connected and not missing and self.board_placed.isChecked() and not busy)
+        self.run_button.setEnabled(c.connected and self.board_placed.isChecked() and not busy)
         self.cancel_button.setEnabled(busy)
         self.accept_button.setEnabled(self.pending is not None and not busy)
         last = c.settings.last_calibration
-        ok_last = bool(last) and Path(last).is_file() and optional_import("echogui.core.calibration") is not None
+        ok_last = bool(last) and Path(last).is_file()
         self.reuse_button.setEnabled(ok_last and not busy)
         if ok_last:
-            try:
-                import json
-
-                created = json.loads(Path(last).read_text()).get("created_utc")
-            except (OSError, ValueError):
-                created = None
-            self.last_label.setText(f"Last valid calibration: {last} ({age_text(created)})")
+            self.last_label.setText(f"Last valid calibration: {last} ({calibration_age_text(last)})")
         else:
             self.last_label.setText("No previous calibration to reuse.")
         if c.calibration is not None and self.pending is None:
@@ -122,11 +89,9 @@ class CalibratePage(Page):
         self._show_current()
         if self.viewport is not None:
             # the board and the robot above it, not the whole work cell
-            layout = tasks.workcell_layout(self.controller.devices)
-            board = getattr(layout, "board_T_B", None)
-            if board is not None:
-                c = np.asarray(board, float)[:3, 3]
-                self.viewport.focus_on(np.vstack([c, c + [0.0, 0.0, 0.35]]), radius_m=0.55)
+            d = self.controller.devices
+            c = (d.layout if d is not None else DEFAULT_LAYOUT).board_T_B[:3, 3]
+            self.viewport.focus_on(np.vstack([c, c + [0.0, 0.0, 0.35]]), radius_m=0.55)
 
     @Slot()
     def _show_current(self) -> None:
@@ -140,18 +105,16 @@ class CalibratePage(Page):
             if self.pending_board_points is not None:
                 self.viewport.set_points("calibration_lines", self.pending_board_points, point_size=2)
             elif self.controller.calibration_capture is not None:
-                pts = tasks.calibration_board_points(self.controller.calibration_capture, result.T_C_L)
+                pts = board_points_B(self.controller.calibration_capture, result.T_C_L)
                 self.viewport.set_points("calibration_lines", pts, point_size=2)
 
-    def show_report(self, result, diversity=None) -> None:
-        self.plots.show_result(result.per_pose_rms_m, getattr(result, "residuals_m", None),
-                               getattr(result, "overall_rms_m", None), getattr(result, "outlier_poses", ()))
+    def show_report(self, result: CalibrationResult, diversity: DiversityReport | None = None) -> None:
+        self.plots.show_result(result.per_pose_rms_m, result.residuals_m, result.overall_rms_m, result.outlier_poses)
         st = np.asarray(result.sigma_translation_m, float) * 1000.0
         sr = np.asarray(result.sigma_rotation_deg, float)
         rms = np.asarray(result.per_pose_rms_m, float) * 1000.0
-        degeneracy = getattr(result, "degeneracy", None)
-        findings = _findings(degeneracy) + (_findings(diversity) if diversity is not None else [])
-        outliers = list(getattr(result, "outlier_poses", []) or [])
+        findings = _findings(result.degeneracy) + (list(diversity.findings) if diversity is not None else [])
+        outliers = list(result.outlier_poses)
         lines = [
             f"<b>Overall RMS {1000.0 * result.overall_rms_m:.2f} mm</b> — per pose mean {rms.mean():.2f} mm "
             f"(range {rms.min():.2f}–{rms.max():.2f} mm), {result.n_poses_used} poses, {result.n_inliers} inliers",
@@ -174,7 +137,6 @@ class CalibratePage(Page):
         c = self.controller
         if not c.connected or self.busy:
             return
-        surface = self.surface_points()
         try:
             session = c.ensure_session()
         except Exception as exc:
@@ -186,10 +148,9 @@ class CalibratePage(Page):
         self.report.setText("")
         self.progress.setValue(0)
         self.progress.show()
-        stop = c.new_stop_event()
-        fn = partial(tasks.run_calibration, c.devices, session, c.settings, None if retreat else c.last_tcp, stop,
-                     retreat=retreat, surface_points=surface)
-        self._runner.start(fn)
+        self._runner.start(Step(calibrate, c.devices, session, params=c.settings.acquisition_params(),
+                                T_B_C_now=None if retreat else c.last_tcp, retreat=retreat,
+                                surface_points=c.surface_points(), stop=c.new_stop_event()))
         self._refresh()
 
     @Slot()
@@ -203,7 +164,7 @@ class CalibratePage(Page):
         self.progress_label.setText(stage)
 
     @Slot(object)
-    def _on_finished(self, run) -> None:
+    def _on_finished(self, run: CalibrationRun) -> None:
         self.pending = run.result
         self.pending_board_points = run.board_points_B
         self.controller.set_calibration_capture(run.capture)
@@ -216,9 +177,7 @@ class CalibratePage(Page):
     @Slot(str)
     def _on_failed(self, message: str) -> None:
         self.progress.hide()
-        self.progress_label.setText(f"Calibration failed: {message}")
-        self.controller.set_failed("calibrate", message)
-        self.controller.error.emit("Calibration failed", message)
+        self.report_failure("Calibration failed", message, self.progress_label, "Calibration failed")
         self._refresh()
 
     @Slot()
@@ -240,7 +199,7 @@ class CalibratePage(Page):
     def reuse_last(self) -> None:
         path = self.controller.settings.last_calibration
         try:
-            result = tasks.load_calibration_file(path)
+            result = load_calibration(path)
         except Exception as exc:
             self.controller.error.emit("Cannot reuse the last calibration", str(exc))
             return
@@ -249,22 +208,14 @@ class CalibratePage(Page):
         self.controller.set_calibration(result, f"reused {path}", save=False)
         # Save a copy into this session (if one is live) so the session is complete on its own.
         if self.controller.session is not None and not self.controller.offline:
-            self.controller._save("calibration", lambda s: s.save_calibration(result))
+            self.controller.save("calibration", lambda s: s.save_calibration(result))
         self.controller.message.emit("Reusing the last calibration")
         self._refresh()
 
 
-def _findings(obj) -> list[str]:
-    if obj is None:
-        return []
-    if isinstance(obj, dict):
-        f = obj.get("findings", [])
-        if not f and obj.get("ok") is False:
-            f = [str(obj.get("advice", "degenerate"))]
-        return [str(x) for x in f]
-    if isinstance(obj, (list, tuple)):
-        return [str(x) for x in obj]
-    f = getattr(obj, "findings", None)
-    if f is not None:
-        return [str(x) for x in f]
-    return [str(obj)]
+def _findings(degeneracy: dict) -> list[str]:
+    """What the pose-diversity check of a calibration found (CALIBRATION.json's `degeneracy`)."""
+    found = [str(x) for x in degeneracy.get("findings", [])]
+    if not found and degeneracy.get("ok") is False:
+        found = [str(degeneracy.get("advice", "degenerate"))]
+    return found

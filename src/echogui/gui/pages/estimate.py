@@ -18,10 +18,11 @@ from PySide6.QtWidgets import (
     QPushButton,
 )
 
-from echogui.gui import tasks
 from echogui.gui.pages.base import Page, wrapped_label
+from echogui.gui.workers import Step
+from echogui.workflow.estimate import estimate_params, run_estimate
+from echogui.workflow.report import method_text, number
 
-MODULES = {"estimate": "echogui.core.estimate"}
 AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
 LAYERS = (("raw", "raw cloud"), ("preprocessed", "preprocessed"), ("aligned_template", "aligned template"),
           ("shape_model", "fitted shape model"), ("probe", "p_S, normal and probe frame"))
@@ -79,12 +80,9 @@ class EstimatePage(Page):
         self.layout_.addWidget(box)
         self.layout_.addStretch(1)
         self._stage_rows: dict[str, tuple[QLabel, QProgressBar]] = {}
-        self._runner = self.runner("estimate")
-        self._runner.progress.connect(self._on_progress)
-        self._runner.finished.connect(self._on_finished)
-        self._runner.failed.connect(self._on_failed)
-        self._runner.cancelled.connect(self._on_cancelled)
-        self._runner.done.connect(self._refresh)
+        self._runner = self.runner("estimate",
+                                   progress=self._on_progress, finished=self._on_finished, failed=self._on_failed,
+                                   cancelled=self._on_cancelled, done=self._refresh)
         self.run_button.clicked.connect(self.start)
         self.cancel_button.clicked.connect(self._runner.cancel)
         for sig in (controller.cloud_changed, controller.pose_changed):
@@ -92,21 +90,14 @@ class EstimatePage(Page):
         controller.pose_changed.connect(self._show_results)
         self._refresh()
 
-    def missing(self) -> list[str]:
-        return tasks.missing_modules(MODULES)
-
     def params_dict(self) -> dict:
-        return {"template": self.template.currentText(), "head_axis": self.head_axis.currentText(),
-                "anterior_axis": self.anterior_axis.currentText(),
-                "standoff_m": self.controller.settings.standoff_mm / 1000.0,
-                "exclude_subject": tasks.simulated_subject(self.controller.settings)}
+        return self.controller.settings.exam_options(self.template.currentText(), self.head_axis.currentText(),
+                                                     self.anterior_axis.currentText()).estimate_choices()
 
     @Slot()
     def _refresh(self, *_):
-        missing = self.missing()
-        self.show_unavailable(missing)
         has_cloud = self.controller.raw_cloud is not None
-        self.run_button.setEnabled(has_cloud and not missing and not self.busy)
+        self.run_button.setEnabled(has_cloud and not self.busy)
         self.run_button.setText("Reprocess" if self.controller.pose is not None else "Run estimate")
         self.cancel_button.setEnabled(self.busy)
 
@@ -122,7 +113,7 @@ class EstimatePage(Page):
         if pts is None or self.busy:
             return
         try:
-            params = tasks.estimate_params(**self.params_dict())
+            params = estimate_params(**self.params_dict())
         except Exception as exc:
             self.controller.error.emit("Cannot start the estimate", str(exc))
             return
@@ -130,7 +121,7 @@ class EstimatePage(Page):
         self._clear_stages()
         self.progress.setValue(0)
         self.stage_label.setText("Starting…")
-        self._runner.start(partial(tasks.run_estimate, pts, params), in_process=True)
+        self._runner.start(Step(run_estimate, pts, params, in_child=True))
         self._refresh()
 
     def _clear_stages(self) -> None:
@@ -167,8 +158,8 @@ class EstimatePage(Page):
         self.controller.set_estimate(result, params=self.params_dict())
         if not bool(result.pose.get("converged", True)):
             self.controller.error.emit("Estimate did not converge",
-                                       f"best fitness {_num(result.pose.get('fitness'), 3)} (scale "
-                                       f"{_num(result.pose.get('scale'), 2)}): check the pose before moving, "
+                                       f"best fitness {number(result.pose.get('fitness'), 3)} (scale "
+                                       f"{number(result.pose.get('scale'), 2)}): check the pose before moving, "
                                        "or reprocess with other parameters")
         # Show the stages, not the raw cloud they came from (raw stays one click away).
         self.toggles["raw"].setChecked(False)
@@ -177,9 +168,7 @@ class EstimatePage(Page):
 
     @Slot(str)
     def _on_failed(self, message: str) -> None:
-        self.stage_label.setText(f"Failed: {message}")
-        self.controller.set_failed("estimate", message)
-        self.controller.error.emit("Estimate failed", message)
+        self.report_failure("Estimate failed", message, self.stage_label, "Failed")
 
     @Slot()
     def _on_cancelled(self) -> None:
@@ -192,19 +181,20 @@ class EstimatePage(Page):
             self.results.setText("")
             return
         r = self.controller.estimate_result
-        lines = [f"<b>Template {pose.get('template')}</b>, scale {_num(pose.get('scale'), 2)}, "
-                 f"fitness {_num(pose.get('fitness'), 3)}, inlier RMSE {_num(1000 * pose.get('inlier_rmse_m', np.nan), 2)} mm, "
-                 f"converged {pose.get('converged')}, total {_num(pose.get('elapsed_s'), 2)} s"]
+        rmse_mm = number(1000 * pose.get("inlier_rmse_m", np.nan), 2)
+        lines = [f"<b>Template {pose.get('template')}</b>, scale {number(pose.get('scale'), 2)}, "
+                 f"fitness {number(pose.get('fitness'), 3)}, inlier RMSE {rmse_mm} mm, "
+                 f"converged {pose.get('converged')}, total {number(pose.get('elapsed_s'), 2)} s"]
         how = method_text(pose)
         if how:
             lines.append(how)
-        timings = getattr(r, "timings", None) if r is not None else None
+        timings = r.timings if r is not None else None
         if timings:
             # the stages, not every sub-step and CPU counter (those are in the session's pose.json)
             main = {k.removesuffix("_s"): v for k, v in dict(timings).items()
                     if "." not in k and "_cpu" not in k}
-            lines.append("Timings: " + ", ".join(f"{k} {_num(v, 2)} s" for k, v in main.items()))
-        stages = getattr(getattr(r, "preprocess", None), "stages", None) if r is not None else None
+            lines.append("Timings: " + ", ".join(f"{k} {number(v, 2)} s" for k, v in main.items()))
+        stages = r.preprocess.stages if r is not None else None
         if stages:
             lines.append("Preprocessing: " + " → ".join(f"{s.name} {s.count:,}" for s in stages))
         self.results.setText("<br>".join(lines))
@@ -216,13 +206,10 @@ class EstimatePage(Page):
             return
         r = c.estimate_result
         if r is not None:
-            pre = getattr(getattr(r, "preprocess", None), "points", None)
-            if pre is not None:
-                v.set_points("preprocessed", pre, point_size=2)
-            aligned = getattr(getattr(r, "registration", None), "aligned_points", None)
-            if aligned is not None:
-                v.set_points("aligned_template", aligned, point_size=2)
-            sm = (getattr(getattr(r, "registration", None), "info", None) or {}).get("shape_model") or {}
+            v.set_points("preprocessed", r.preprocess.points, point_size=2)
+            if r.registration.aligned_points is not None:
+                v.set_points("aligned_template", r.registration.aligned_points, point_size=2)
+            sm = (r.registration.info or {}).get("shape_model") or {}
             if sm.get("used") and sm.get("vertices_B") is not None:
                 v.set_points("shape_model", sm["vertices_B"], point_size=6)  # ~300 hm08 chest vertices
             else:
@@ -240,28 +227,3 @@ class EstimatePage(Page):
     def _toggle(self, layer: str, on: bool) -> None:
         if self.viewport is not None:
             self.viewport.set_visible(layer, on)
-
-
-def method_text(pose: dict) -> str:
-    """How the point was found, in one line: the method, the best atlas, and whether the
-    shape model moved it (and if not, why). Empty for methods without atlases."""
-    info = pose.get("registration_info") or {}
-    method = pose.get("method") or ""
-    if not isinstance(info, dict) or "best_atlas" not in info:
-        return f"Method {method}" if method else ""
-    text = f"Method {method}: best atlas {info['best_atlas']}"
-    sm = info.get("shape_model")
-    if isinstance(sm, dict):
-        if sm.get("used"):
-            text += (f"; shape model fitted ({_num(1000 * sm.get('rms_m', np.nan), 1)} mm off the scan), "
-                     f"point moved {_num(1000 * sm.get('shift_m', np.nan), 1)} mm from the atlases'")
-        else:
-            text += f"; shape model not used: {sm.get('reason', '?')}"
-    return text
-
-
-def _num(v, digits: int) -> str:
-    try:
-        return f"{float(v):.{digits}f}"
-    except (TypeError, ValueError):
-        return "?"

@@ -1,4 +1,5 @@
-"""The widened-patient options shared by `echogui simulate` and `echogui sim`.
+"""The widened-patient options shared by `echogui simulate`, `echogui sim` and the world
+process (`python -m echogui.devices.sim`); import-light like `options.py`.
 
 A patient spec (devices/sim/patient.PatientSpec) comes from one of: `--population
 FAMILY:SUBJECT[:TRIAL]` (a drawn benchmark trial), `--patient-seed N` (a draw for the body
