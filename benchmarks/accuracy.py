@@ -9,8 +9,9 @@ ground-truth PMI. Then Table II: surface metrics for a male-like and a female-li
 5 clearance/tilt configurations.
 
 Methods: 'paper' (II-C: FPFH + FGR + ICP, ±10 % scale loop), 'ours' (the default of
-`echogui estimate`: multi-start multi-atlas, then the chest shape model, core/shape_model.py),
-'multiatlas' ('ours' without the shape model: what 'ours' was until 2026-12-16), 'template'
+`echogui estimate` since 2026-12-24: the chest shape model of its own 80-body family fitted
+from starts along the trunk, registration/ours.py; until then multi-atlas + shape model),
+'multiatlas' (multi-start multi-atlas: what 'ours' was until 2026-12-16), 'template'
 (the patient-frame template fit) and 'atlas' (template fit, then atlases started from it).
 'ours', 'multiatlas' and 'atlas' are evaluated leave-one-out: the subject's own phantom is in
 neither its atlases nor its shape model. The multi-start's few settings (3 starts 8 cm
@@ -19,6 +20,12 @@ were chosen for speed at equal accuracy on trial set 0; the shape model's settin
 first ones (λ 1, all modes, 30 iterations, pairs 20 -> 8 mm), measured on all four sets and
 not tuned (variations in the note of issue 4 were all within noise or worse).
 
+Figures (2026-12-25, `--methods ours,multiatlas,paper --no-surface`, 11 phantoms x 3 trials):
+  ours 14.4 mm mean, 134 mm worst, within-subject SD 26.1 mm, 27 % converged (worst converged
+  12.8 mm); multiatlas 8.5 / 19.3 / 1.1 mm, 100 %; paper 30.1 / 218 / 29.5 mm, 79 %. The new
+  'ours' loses here to multiatlas, on the two large female builds most (female_heavy_large
+  50 mm mean, female_short_large 36.5 mm: placed 9-12 cm off), and wins on the widened
+  population it was made for (population_trials.py).
 Figures (2026-12-16, 11 phantoms x 3 trials, `--methods paper,ours,multiatlas,template,atlas`):
   method      mean e_∥  worst    within-subject SD  ICC(1,1)  converged  median registration
   paper       30.0 mm   218 mm   30.1 mm            0.63       79 %       2.4 s

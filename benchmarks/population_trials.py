@@ -10,24 +10,29 @@ capture of each trial, preprocessed once. Per trial and method the records keep 
 it converged, the body, the posture family and the whole spec; the table gives per posture
 family the mean, worst, within-subject SD and converged share, then the worst trials.
 
+After the table comes the reliability report of the predicted error (benchmarks/confidence.py;
+`population_FAMILY_reliability.png` beside the CSVs).
+
 Only the `tune` family is for looking at while developing; `validate` and `test` are kept
 unseen until the method is frozen (issue 10).
 
-Figures, tune family, the methods as merged on 2026-12-20 (main 3b269b2; 10 bodies x 8 trials,
-`--population tune --methods paper,ours,multiatlas`; mean / worst e_∥ over all trials,
-converged share, converged trials' mean and how many of them are > 20 mm):
-  ours        sides 16.9 / 62 mm, 55 %, 13.2 mm, 1    abducted 48.7 / 162 mm, 30 %, 22.4 mm, 5
-              abdomen 43.8 / 127 mm, 15 %, 13.9 mm, 1  mixed_neck 32.9 / 101 mm, 5 %, 32.0 mm, 1
-              all 35.6 / 162 mm, 26 % converged, 8 of the 21 converged > 20 mm (worst 32 mm)
-  multiatlas  all 36.2 / 156 mm, 26 %, 7 converged > 20 mm (the same pattern per family)
-  paper       all 52.1 / 215 mm, 62 %, 32 converged > 20 mm (worst 93 mm)
-  Every posture family away from the sides breaks 'ours' (15-30 % converged; abducted arms give
-  the worst errors, 120-160 mm, the fits landing on the upper arm); half the 'sides' trials fail
-  too. 'sides' trials with parts switched off (ours; 20 trials each): the planner's aim instead
-  of the operator's 19.4 mm mean, 60 %; no shift/yaw/sink 16.8 mm, 50 %; posture only (no
-  placement, bumps or breathing, planner's aim) 10.4 mm mean, 20.9 mm worst, 75 % converged: the
-  population bodies alone double the shipped benchmark's 4.7 mm, and placement, breathing,
-  bumps and the operator's aim together take it to 17 mm.
+Figures, 2026-12-25, 'ours' = the chest shape model of its own 80-body family (prior weight 40),
+its confidence constants from tune (+ validate for the bound: benchmarks/confidence.py);
+10 bodies x 8 trials a family, `--methods ours,paper`; mean / worst e_∥ over all trials:
+  tune      ours 13.5 / 104 and 16.3 / 80 mm (two halves of 40), 9 of 80 > 20 mm;
+            paper 56.3 / 215 and 45.9 / 213 mm
+  validate  ours 24.8 / 107 and 27.7 / 196 mm, 18 of 80 > 20 mm (most slid 7-9 cm along the
+            head axis); paper 34.1 / 165 and 36.3 / 219 mm
+  test (held out, run once with everything frozen; the figure to report):
+    ours   sides 30.0 / 94 mm, 20 % converged; abducted 18.6 / 80, 35 %; abdomen 33.5 / 131, 20 %;
+           mixed_neck 18.7 / 90, 10 %; all 25.2 / 131 mm, within-subject SD 28.8 mm,
+           21 % converged (17 of 80), converged mean 11.8 mm, 1 converged > 20 mm (53.7 mm)
+    paper  all 55.0 / 260 mm, 65 % converged, 27 converged > 20 mm (worst 183 mm)
+  'ours' is better than 'paper' on every posture family by mean and by worst, and far short of
+  issue 10's targets: a fifth converged, one broken promise; the failures are confident
+  placements 7-13 cm off along the head axis (docs/reliability_test_family.png).
+Earlier (2026-12-20, the atlas-based 'ours' of main 3b269b2, tune): ours 35.6 / 162 mm, 26 %
+converged, 8 of 21 converged > 20 mm; multiatlas 36.2 / 156; paper 52.1 / 215.
 """
 
 from __future__ import annotations
@@ -40,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from echogui.core.estimate import pose_confidence
 from echogui.core.evaluation import tangential_error, trials_report
 from echogui.core.io import to_jsonable
 from echogui.core.phantoms import list_phantoms
@@ -118,18 +124,22 @@ def run_population(family: str, n_trials: int, methods: list[str], templates: di
                 # a shipped body is never its own atlas (leave-one-out, as the shipped benchmark);
                 # population bodies are in no atlas and no shape model
                 exclude = (body,) if body in shipped and m in ("ours", "multiatlas", "atlas") else ()
-                reg = register(pre.points, pre.normals, "auto", RegistrationParams(method=m, atlas_exclude=exclude),
-                               templates=templates)
+                reg_params = RegistrationParams(method=m, atlas_exclude=exclude)
+                reg = register(pre.points, pre.normals, "auto", reg_params,
+                               templates=templates, bed_plane=pre.bed_plane)
                 pp = probe_pose(pre.points, reg.template_point_B)
+                # the same decision as `echogui estimate` (core.estimate): the snap onto the scan counts
+                unc, conv, reason = pose_confidence(reg, pp, reg_params.ours.converged_max_m)
                 t_reg = time.perf_counter() - t0
                 e = float(tangential_error(pp.point_m, pp.normal, gt))
                 v = np.asarray(truth["patient_T_B"])[:3, :3].T @ (pp.point_m - gt)
                 cands = {c: {"fitness": d.get("fitness"), "selection_cost_m": d.get("selection_cost_m")}
                          for c, d in reg.info.get("candidates", {}).items()}
                 rec = {"family": family, "body": body, "sex": truth["sex"], "subject_index": s, "trial": k,
-                       "posture_family": tr.posture_family, "method": m, "e_par_m": e, "converged": bool(reg.converged),
-                       "reason": reg.reason, "template": reg.template, "scale": reg.scale, "fitness": reg.fitness,
-                       "uncertainty_m": getattr(reg, "uncertainty_m", None), "probe_point_B": pp.point_m,
+                       "posture_family": tr.posture_family, "method": m, "e_par_m": e, "converged": bool(conv),
+                       "reason": reason, "template": reg.template, "scale": reg.scale, "fitness": reg.fitness,
+                       "uncertainty_m": unc,
+                       "evidence": _evidence(reg, pp), "probe_point_B": pp.point_m,
                        "probe_normal_B": pp.normal, "pmi_B": gt, "pmi_normal_B": truth["pmi_normal_B"],
                        "error_patient_frame_m": {"lateral": v[0], "head": v[1], "anterior": v[2]},
                        "seed": tr.seed, "attempts": tr.attempts, "patient_spec": tr.patient_spec.to_json(),
@@ -139,12 +149,28 @@ def run_population(family: str, n_trials: int, methods: list[str], templates: di
                        "simulate_s": t_sim, "preprocess_s": t_pre, "registration_s": t_reg, "candidates": cands}
                 records.append(rec)
                 print(f"  {body:12s} t{k} {tr.posture_family:10s} {m:10s} e∥ {e * 1e3:6.1f} mm "
-                      f"{'ok ' if reg.converged else 'NOT'} {reg.template:6s} (lat {v[0] * 1e3:+6.1f} head {v[1] * 1e3:+6.1f} "
+                      f"{'ok ' if conv else 'NOT'} {reg.template:6s} u {(unc or float('nan')) * 1e3:5.1f} (lat {v[0] * 1e3:+6.1f} head {v[1] * 1e3:+6.1f} "
                       f"ant {v[2] * 1e3:+6.1f} mm)  sim {t_sim:.1f}s pre {t_pre:.1f}s reg {t_reg:.1f}s",
                       file=sys.stderr, flush=True)
     _write(records, family, methods, out)
     _table(records, methods, posture_families)
+    # the predicted error against the observed one (benchmarks/confidence.py: the same report offline)
+    from confidence import report
+
+    report(records, plot=out / f"population_{family}_reliability.png", title=f"{family} family")
     return records
+
+
+def _evidence(reg, pp) -> dict:
+    """What the confidence of 'ours' rests on, kept so its constants can be chosen offline
+    (on the tune family only): every placement's score and point, the normal, p_S."""
+    i = reg.info
+    if "start_scores_m" not in i:
+        return {}
+    return {"scores_m": i["scores_m"], "fit_points_B": i["fit_points_B"], "start_scores_m": i["start_scores_m"],
+            "start_points_B": i["start_points_B"], "point_B": reg.template_point_B, "probe_point_B": pp.point_m,
+            "normal_B": pp.normal, "skin_normal_B": i.get("evidence", {}).get("normal_B"),
+            **{k: v for k, v in i.get("evidence", {}).items() if k not in ("why", "normal_B")}}
 
 
 def _write(records: list[dict], family: str, methods: list[str], out: Path) -> None:

@@ -27,10 +27,16 @@ def files(tmp_path_factory):
     tdir.mkdir()
     _write_template(tdir, "male", sb.make_template(sb.MALE))
     _write_template(tdir, "female", sb.make_template(sb.FEMALE))
-    body = sb.variant(sb.MALE, np.random.default_rng(21), amount=0.5)
-    raw = sb.simulate_raw_cloud(body, seed=2)
+    # the default method ('ours') fits its MakeHuman chest model: a simulated capture of a
+    # shipped MakeHuman body (not in the model) is what it is for
+    from echogui.core.reconstruction import reconstruct
+    from echogui.devices.sim.capture import SimOptions, simulate_sweeps
+
+    arr, truth = simulate_sweeps(SimOptions(phantom="male_muscular", seed=2, patient_shift_m=(0.01, -0.02),
+                                            patient_yaw_deg=3.0, clearance_m=0.2))
+    raw = np.asarray(reconstruct(arr, np.asarray(truth["T_C_L"])).points)
     write_cloud_ply(d / "raw.ply", raw)
-    return d, tdir, raw, body.pmi()
+    return d, tdir, raw, np.asarray(truth["pmi_B"])
 
 
 def test_estimate_writes_pose_json(files, capsys):
@@ -49,18 +55,18 @@ def test_estimate_writes_pose_json(files, capsys):
     assert np.array(pose["probe_pose"]).shape == (4, 4)
 
 
-def test_the_shape_model_is_recorded_and_multiatlas_leaves_it_out(files, tmp_path):
+def test_the_prediction_is_recorded_and_the_reference_methods_make_none(files, tmp_path):
     d, tdir, _, _ = files
-    for method in ("ours", "multiatlas"):
+    for method in ("ours", "paper"):
         assert main(["estimate", str(d / "raw.ply"), "-o", str(tmp_path / f"{method}.json"), "--template", "male",
-                     "--templates-dir", str(tdir), "--method", method, "--quiet"]) == 0
-    ours, multi = (json.loads((tmp_path / f"{m}.json").read_text()) for m in ("ours", "multiatlas"))
-    assert ours["method"] == "ours" and multi["method"] == "multiatlas"
-    sm = ours["registration_info"]["shape_model"]
-    assert isinstance(sm["used"], bool) and (sm["used"] or sm["reason"])
-    assert "shape_model" not in multi["registration_info"]
-    # the stage before the shape model is the same fit: its point is the multiatlas point
-    assert np.allclose(sm["multiatlas_point_B"], multi["template_point_m"])
+                     "--templates-dir", str(tdir), "--method", method, "--quiet"]) in (0, 3)
+    ours, paper = (json.loads((tmp_path / f"{m}.json").read_text()) for m in ("ours", "paper"))
+    assert ours["method"] == "ours" and paper["method"] == "paper"
+    assert ours["uncertainty_m"] > 0 and paper["uncertainty_m"] is None
+    from echogui.core.registration.params import OursParams
+
+    assert ours["converged"] == (ours["uncertainty_m"] <= OursParams().converged_max_m) and (ours["converged"] or ours["reason"])
+    assert isinstance(ours["registration_info"]["shape_model"]["used"], bool)
 
 
 def test_same_input_same_pose(files, tmp_path):

@@ -11,6 +11,8 @@ from echogui.cli import main
     (["--phantom", "nobody"], "no phantom named 'nobody'"),
     (["--head-axis", "+z", "--anterior-axis", "+z"], "axis"),
     (["--calibration", "missing.json"], "missing.json"),
+    (["--population", "tune:99"], "--population must be FAMILY:SUBJECT"),
+    (["--population", "tune:1", "--phantom", "male_average"], "not both"),
 ])
 def test_bad_options_are_one_line_and_status_2(args, words, tmp_path, capsys):
     out = tmp_path / "session"

@@ -97,7 +97,7 @@ def test_atlas_method_leave_one_out(male_thin_scan):
     assert np.array_equal(r.template_point_B, r2.template_point_B)
 
 
-# --- 'ours': the multi-start multi-atlas method's pieces
+# --- 'multiatlas': the multi-start multi-atlas method's pieces
 
 
 def test_template_atlas_keeps_the_annotation_and_is_memoised():
@@ -126,12 +126,12 @@ def test_prefetch_and_prepare_give_the_same_prepared_atlases():
     assert multiatlas._prepare_ms(atl["male_thin"], p)[0] is src
 
 
-def test_ours_leave_one_out_on_a_clean_scan(male_thin_scan):
+def test_multiatlas_leave_one_out_on_a_clean_scan(male_thin_scan):
     pts, gt = male_thin_scan
     tpl = {k: load_template(k) for k in ("male", "female")}
-    p = RegistrationParams(method="ours", atlas_exclude=("male_thin",))
+    p = RegistrationParams(method="multiatlas", atlas_exclude=("male_thin",))
     r = register(pts, np.zeros_like(pts), "auto", p, templates=tpl)
-    assert r.method == "ours" and r.converged, r.reason
+    assert r.method == "multiatlas" and r.converged, r.reason
     assert "male_thin" not in r.info["atlas_costs_m"] and "male_thin" not in r.info["atlas_starts"]
     assert "template:male" in r.info["atlas_starts"]  # the templates are members too
     assert np.linalg.norm(r.template_point_B - gt) < 0.02

@@ -14,17 +14,21 @@ CONTRACT_KEYS = {"probe_point_m", "probe_normal", "probe_pose", "template", "sca
 
 @pytest.fixture(scope="module")
 def run():
-    body = sb.variant(sb.FEMALE, np.random.default_rng(3), amount=0.5)
-    pose = sb.placement((-0.02, 0.01), -4.0)
-    raw = sb.simulate_raw_cloud(body, seed=8, pose=pose)
+    """The default pipeline ('ours') on a simulated two-sweep capture of a MakeHuman body the
+    chest shape model never saw (its members are a family of their own)."""
+    from echogui.core.reconstruction import reconstruct
+    from echogui.devices.sim.capture import SimOptions, simulate_sweeps
+
+    arr, truth = simulate_sweeps(SimOptions(phantom="female_muscular", seed=4, patient_shift_m=(-0.01, 0.02),
+                                            patient_yaw_deg=-4.0, clearance_m=0.2))
+    raw = np.asarray(reconstruct(arr, np.asarray(truth["T_C_L"])).points)
     seen = []
-    res = estimate(raw, EstimateParams(template="auto"), progress=lambda s, f: seen.append((s, f)),
-                   templates=TEMPLATES)
-    return res, seen, sb.transform(pose, body.pmi()[None])[0]
+    res = estimate(raw, EstimateParams(), progress=lambda s, f: seen.append((s, f)))
+    return res, seen, truth
 
 
 def test_pose_has_the_contract_keys_and_a_valid_frame(run):
-    res, _, gt = run
+    res, _, _ = run
     pose = res.pose
     assert CONTRACT_KEYS <= set(pose)
     assert pose["converged"] is True and pose["reason"] == ""
@@ -33,16 +37,22 @@ def test_pose_has_the_contract_keys_and_a_valid_frame(run):
     assert np.allclose(T[:3, 2], -np.asarray(pose["probe_normal"]))
     assert np.allclose(T[:3, 3], pose["probe_point_m"])
     assert pose["probe_normal"][2] > 0.7  # out of the body (anterior +z)
-    assert pose["template"] in ("male", "female") and 0.5 < pose["scale"] < 1.6
+    assert pose["template"] == "female" and pose["scale"] == 1.0  # the model's sex; it has no scale loop
 
 
 def test_pose_is_on_the_left_chest_near_the_pmi(run):
-    res, _, gt = run
+    res, _, truth = run
     p = np.asarray(res.pose["probe_point_m"])
     n = np.asarray(res.pose["probe_normal"])
+    gt = np.asarray(truth["pmi_B"])
     d = gt - p
-    assert np.linalg.norm(d - (d @ n) * n) < 0.02
-    assert p[0] > 0.04  # patient's left
+    assert np.linalg.norm(d - (d @ n) * n) < 0.012
+    # the patient's left: +x of the patient frame, from the body's own midline
+    T = np.asarray(truth["patient_T_B"])
+    assert (T[:3, :3].T @ (p - T[:3, 3]))[0] > 0.04
+    # the promise converged makes: the predicted error bounds this one
+    u = res.pose["uncertainty_m"]
+    assert u <= EstimateParams().registration.ours.converged_max_m and np.linalg.norm(d - (d @ n) * n) < 2 * u
 
 
 def test_progress_and_timings(run):
@@ -59,7 +69,9 @@ def test_every_stage_is_kept_for_display(run):
     res, _, _ = run
     assert [s.name for s in res.preprocess.stages][-1] == "surface"
     assert res.pose["stage_counts"]["surface"] == len(res.preprocess.points)
-    assert len(res.registration.aligned_points) == len(TEMPLATES[res.pose["template"]].points)
+    # 'ours' aligns its chest model: the drawn points are the model's vertices
+    sm = res.pose["registration_info"]["shape_model"]
+    assert len(res.registration.aligned_points) == len(sm["vertices_B"]) > 100
 
 
 def test_bad_axes_and_templates_are_input_errors():
@@ -79,31 +91,33 @@ def test_method_shortcut_selects_the_paper_method():
         estimate(raw, EstimateParams(template="male", method="magic"), templates=TEMPLATES)
 
 
-def test_default_method_on_a_held_out_phantom():
-    """The default `estimate` ('ours': multi-atlas, then the shape model) on a simulated
-    MakeHuman body, leave-one-out: the subject's own phantom is in neither the atlases nor
-    the shape model."""
-    from echogui.core.reconstruction import reconstruct
-    from echogui.core.registration import RegistrationParams
-    from echogui.devices.sim.capture import SimOptions, simulate_sweeps
-
-    arr, truth = simulate_sweeps(SimOptions(phantom="female_muscular", seed=4, patient_shift_m=(-0.01, 0.02),
-                                            patient_yaw_deg=-4.0, clearance_m=0.2))
-    raw = np.asarray(reconstruct(arr, np.asarray(truth["T_C_L"])).points)
-    params = EstimateParams(registration=RegistrationParams(atlas_exclude=("female_muscular",)))
-    assert params.registration.method == "ours"
-    res = estimate(raw, params)
-    pose = res.pose
+def test_default_method_records_its_search(run):
+    pose = run[0].pose
     assert pose["method"] == "ours" and pose["converged"], pose["reason"]
-    assert "female_muscular" not in pose["registration_info"]["atlas_costs_m"]
     sm = pose["registration_info"]["shape_model"]
-    assert sm["used"] and "female_muscular" not in sm["members"], sm
-    p, n, gt = np.asarray(pose["probe_point_m"]), np.asarray(pose["probe_normal"]), np.asarray(truth["pmi_B"])
-    d = gt - p
-    assert np.linalg.norm(d - (d @ n) * n) < 0.010  # benchmark: 3.8-6.1 mm on this body
-    for k in ("registration.atlases_s", "registration.starts_s", "registration.refine_s",
-              "registration.shape_model_s"):
+    assert sm["used"] and sm["members"] >= 200 and "female_muscular" not in sm["bodies"], sm["bodies"]
+    for k in ("registration.torso_s", "registration.starts_s", "registration.fit_s"):
         assert pose["timings_s"][k] >= 0
+
+
+def test_a_far_snap_is_a_predicted_error():
+    from echogui.core.estimate import pose_confidence
+    from echogui.core.probe_pose import ProbePose
+    from echogui.core.registration import RegistrationResult
+
+    reg = RegistrationResult(np.eye(4), 1.0, 1.0, 0.001, True, "", [], np.zeros(3), np.zeros((0, 3)),
+                             method="ours", uncertainty_m=0.005)
+    near = ProbePose(point_m=np.array([0.002, 0, 0.001]), normal=np.array([0, 0, 1.0]), T_B_probe=np.eye(4),
+                     T_B_precontact=np.eye(4), neighbours=np.zeros((0, 3)), index=0)
+    u, ok, why = pose_confidence(reg, near, EstimateParams().registration.ours.converged_max_m)
+    assert ok and np.isclose(u, np.hypot(0.005, 0.002)) and why == ""
+    far = ProbePose(point_m=np.array([0.03, 0, 0]), normal=np.array([0, 0, 1.0]), T_B_probe=np.eye(4),
+                    T_B_precontact=np.eye(4), neighbours=np.zeros((0, 3)), index=0)
+    u, ok, why = pose_confidence(reg, far, EstimateParams().registration.ours.converged_max_m)
+    assert not ok and u > 0.03 and "nearest the target is 30 mm" in why
+    # a method that predicts nothing keeps its own rule and says nothing it cannot know
+    paper = RegistrationResult(np.eye(4), 1.0, 1.0, 0.001, True, "", [], np.zeros(3), np.zeros((0, 3)), method="paper")
+    assert pose_confidence(paper, far, EstimateParams().registration.ours.converged_max_m) == (None, True, "")
 
 
 def test_template_method_is_selectable(run):

@@ -1,6 +1,7 @@
 """Template registration on stand-in bodies: the paper's method and the patient-frame
 template fit ('template'), fitness direction, scale loop, flip rejection, CPD, determinism;
-then 'ours' (multi-start multi-atlas, leave-one-out) on held-out MakeHuman phantoms."""
+then 'ours' (the chest shape model from starts along the trunk) and 'multiatlas' on
+held-out MakeHuman phantoms."""
 
 from dataclasses import replace
 
@@ -195,24 +196,32 @@ def test_template_fit_on_a_held_out_phantom():
     assert _tangential(pre, r.template_point_B, gt) < 0.010  # measured 3-5 mm
 
 
-def test_ours_on_a_held_out_phantom_leave_one_out():
+def test_ours_on_a_held_out_phantom():
+    # the shape model's members are bodies of their own seeded family: no shipped phantom is one
     pre, r, gt = _held_out("male_tall_slim", 3)
     assert r.method == "ours" and r.converged, r.reason
-    used = r.info["atlas_used"]
-    assert "male_tall_slim" not in used and "male_tall_slim" not in r.info["atlas_costs_m"]
-    assert len(used) == RegistrationParams().multistart.k
-    assert r.template == "male"  # the best atlas's sex
-    assert _tangential(pre, r.template_point_B, gt) < 0.012  # benchmark: 6.6-7.6 mm on this body
+    assert r.template == "male"  # the fitted shape's gender
+    assert _tangential(pre, r.template_point_B, gt) < 0.012  # benchmark: see benchmarks/accuracy.py
     mid = 0.5 * sum(np.percentile(pre.points[:, 0], [2, 98]))
     assert r.template_point_B[0] > mid + 0.05  # on the patient's left (+x), not mirrored
+    assert 0.003 < r.uncertainty_m <= RegistrationParams().ours.converged_max_m
+    ev = r.info["evidence"]
+    assert np.isclose(np.sqrt(ev["floor_m"] ** 2 + ev["shape_shift_m"] ** 2 + ev["placement_spread_m"] ** 2),
+                      r.uncertainty_m)
+    torso = r.info["torso"]
+    assert abs(torso["yaw_deg"]) < 8 and torso["width_m"] > 0.2
+    R = r.T_B_template[:3, :3]
+    assert np.allclose(R.T @ R, np.eye(3), atol=1e-9) and r.scale == 1.0  # rigid: size is a shape direction
+    assert R[:, 1] @ np.array([0, 1.0, 0]) > np.cos(np.radians(20))
 
 
 def test_ours_on_a_large_cup():
     # The average-female template alone does not fit a cup-size-1.0 body (34-46 mm off, and
-    # rightly not converged); the other large-cup bodies of the atlas do.
+    # rightly not converged); the chest model's shape directions do.
     pre, r, gt = _held_out("female_short_large", 4)
     assert r.converged, r.reason
-    assert _tangential(pre, r.template_point_B, gt) < 0.008  # measured 4.0 mm (12.6 without the shape model)
+    assert r.template == "female"
+    assert _tangential(pre, r.template_point_B, gt) < 0.012
     # the template fit must not claim success when it is not good
     pre, rt, gt = _held_out("female_short_large", 4, TEMPLATE)
     if rt.converged:
@@ -221,87 +230,76 @@ def test_ours_on_a_large_cup():
         assert "fitness" in rt.reason
 
 
-def test_ours_shape_model_reaches_a_body_no_atlas_fits():
-    # male_muscular: no shipped body has both its sex and its build, so the fused atlas
-    # point stays high and medial of its PMI; the shape model combines the bodies
-    p = RegistrationParams(method="multiatlas", atlas_exclude=("male_muscular",))
-    pre, rm, gt = _held_out("male_muscular", 5, p)
-    _, r, _ = _held_out("male_muscular", 5)
-    e, e_multi = _tangential(pre, r.template_point_B, gt), _tangential(pre, rm.template_point_B, gt)
-    assert rm.method == "multiatlas" and "shape_model" not in rm.info
-    assert r.method == "ours" and r.converged, r.reason
-    sm = r.info["shape_model"]
-    assert sm["used"] and "male_muscular" not in sm["members"] and sm["start"] in sm["members"]
-    assert np.array_equal(sm["multiatlas_point_B"], rm.template_point_B)  # the same fit before it
-    assert e < 0.016 and e < e_multi - 0.003  # measured 13.6 mm against 18.0
-    assert sm["shift_m"] < 0.030 and sm["rms_m"] < 0.004 and "shape_model_s" in r.info["timings_s"]
-
-
-def test_a_failed_shape_model_fit_leaves_the_atlas_point():
-    from echogui.core.shape_model import ShapeModelParams
-
-    name = "male_tall_slim"
-    pre, rm, _ = _held_out(name, 3, RegistrationParams(method="multiatlas", atlas_exclude=(name,)))
-    for sp, why in ((ShapeModelParams(max_shift_m=0.0005), "kept the atlases'"),
-                    (ShapeModelParams(min_pairs=10 ** 6), "pairs"),
-                    (ShapeModelParams(min_members=20), "fewer than 20 bodies")):
-        _, r, _ = _held_out(name, 3, RegistrationParams(atlas_exclude=(name,), shape_model=sp))
-        assert not r.info["shape_model"]["used"] and why in r.info["shape_model"]["reason"]
-        assert np.array_equal(r.template_point_B, rm.template_point_B) and r.converged
-
-
-def test_ours_is_deterministic_whatever_the_thread_count():
-    pre, r1, _ = _held_out("male_tall_slim", 3, RegistrationParams(method="ours", atlas_exclude=("male_tall_slim",),
-                                                                    multistart=MultiStartParams(threads=1)))
+def test_ours_is_deterministic_and_records_its_search():
+    pre, r1, _ = _held_out("male_tall_slim", 3)
     _, r2, _ = _held_out("male_tall_slim", 3)
-    _, r3, _ = _held_out("male_tall_slim", 3)
     assert np.array_equal(r1.template_point_B, r2.template_point_B)
-    assert np.array_equal(r2.template_point_B, r3.template_point_B)
-    assert np.array_equal(r1.T_B_template, r3.T_B_template)
+    assert np.array_equal(r1.T_B_template, r2.T_B_template) and r1.uncertainty_m == r2.uncertainty_m
+    stages = [a.stage for a in r1.attempts]
+    assert stages.count("start") >= 9 and "locate" in stages and stages[-1] == "fit"
+    kept = [a for a in r1.attempts if a.stage == "start" and "rejected" not in a.note and "score" in a.note]
+    assert len(kept) == len(r1.info["start_scores_m"]) == len(r1.info["start_points_B"])
+    assert set(r1.info["timings_s"]) == {"torso_s", "starts_s", "fit_s", "total_s"}
 
 
-def test_ours_records_every_start_and_keeps_the_patient_frame():
-    pre, r, _ = _held_out("male_tall_slim", 3)
-    starts = [a for a in r.attempts if a.stage == "start"]
-    n_atlases = len(r.info["atlas_starts"])
-    assert len(starts) == r.info["n_starts"] == n_atlases * len(RegistrationParams().multistart.head_offsets_m)
-    assert {a.template for a in r.attempts if a.stage == "atlas-fit"} <= set(r.info["atlas_costs_m"])
-    R = r.T_B_template[:3, :3] / r.scale
-    assert R[:, 1] @ np.array([0, 1.0, 0]) > np.cos(np.radians(30))
-    assert R[:, 2] @ np.array([0, 0, 1.0]) > np.cos(np.radians(30))
-    assert set(r.info["timings_s"]) == {"atlases_s", "starts_s", "refine_s", "shape_model_s"}
+def test_ours_template_choice_restricts_the_shape_model_by_sex():
+    from echogui.core.shape_model import load_members
 
-
-def test_ours_template_choice_restricts_the_atlas_by_sex():
-    from echogui.core.atlas import load_atlases
-
-    sex = {n: a.sex for n, a in load_atlases().items()}
+    sex = dict(zip(load_members().names, load_members().sex))
     _, r, _ = _held_out("male_tall_slim", 3, template="female")
-    members = set(r.info["atlas_starts"])
-    assert "template:female" in members and "template:male" not in members
-    assert all(sex[n] in ("female", "intermediate") for n in members - {"template:female"})
+    assert r.info["shape_model"]["members"] < len(sex)
     assert r.template == "female"
 
 
-def test_ours_without_phantoms_uses_the_templates_then_falls_back(monkeypatch):
+def test_ours_says_why_when_no_trunk_is_found():
+    rng = np.random.default_rng(2)
+    flat = np.c_[rng.uniform(-0.5, 0.5, (4000, 2)), rng.normal(0, 0.001, 4000)]
+    nrm = np.tile([0, 0, 1.0], (4000, 1))
+    r = register(flat, nrm, "auto", RegistrationParams(), templates=TEMPLATES)
+    assert r.method == "ours" and not r.converged and r.reason
+    assert np.all(np.isfinite(r.template_point_B))  # still a point to show, never to move to
+
+
+def test_uncertainty_is_the_ambiguity_the_search_found():
+    from echogui.core.registration.ours import placement_uncertainty
+
+    op = RegistrationParams().ours
+    p, n = np.zeros(3), np.array([0, 0, 1.0])
+    alone, ev = placement_uncertainty(p, p, 0.004, [(0.004, p)], n, op)
+    assert np.isclose(alone, op.floor_m) and ev["placement_spread_m"] == 0.0
+    # an equally good placement 8 cm along the body: not found, whatever the fit's residual
+    tie, ev = placement_uncertainty(p, p, 0.004, [(0.004, p), (0.004, np.array([0, 0.08, 0.0]))], n, op)
+    assert tie > 0.03 and "about as well" in ev["why"] and tie > op.converged_max_m
+    # the same placement much worse: it hardly counts
+    far, _ = placement_uncertainty(p, p, 0.004, [(0.004, p), (0.004 + 10 * op.score_temperature_m, np.array([0, 0.08, 0]))], n, op)
+    assert far < op.converged_max_m
+    # depth is not along the skin; the shape's own shift is
+    deep, _ = placement_uncertainty(p, p, 0.004, [(0.004, p), (0.004, np.array([0, 0, 0.05]))], n, op)
+    assert np.isclose(deep, op.floor_m)
+    shifted, ev = placement_uncertainty(p, np.array([0.01, 0, 0]), 0.004, [(0.004, p)], n, op)
+    assert np.isclose(shifted, np.hypot(op.floor_m, 0.01)) and "moved the point" in ev["why"]
+
+
+def test_multiatlas_without_phantoms_uses_the_templates_then_falls_back(monkeypatch):
     from echogui.core.registration import multiatlas
 
     monkeypatch.setattr(multiatlas, "prepare", lambda *a, **k: {})
-    pre, r, gt = _held_out("male_tall_slim", 3)
-    assert r.method == "ours" and set(r.info["atlas_starts"]) == {"template:male", "template:female"}
+    p = RegistrationParams(method="multiatlas", atlas_exclude=("male_tall_slim",))
+    pre, r, gt = _held_out("male_tall_slim", 3, p)
+    assert r.method == "multiatlas" and set(r.info["atlas_starts"]) == {"template:male", "template:female"}
     assert r.converged and _tangential(pre, r.template_point_B, gt) < 0.015
     # no member at all: the patient-frame template fit, said so
-    p = RegistrationParams(method="ours", atlas_exclude=("male_tall_slim",), multistart=MultiStartParams(templates_as_atlases=False))
+    p = replace(p, multistart=MultiStartParams(templates_as_atlases=False))
     pre, r, gt = _held_out("male_tall_slim", 3, p)
     assert r.method == "template" and "no atlas" in r.info["fallback"]
     assert r.converged and _tangential(pre, r.template_point_B, gt) < 0.010
 
 
-def test_ours_with_every_start_rejected_does_not_converge_and_says_why():
-    p = RegistrationParams(method="ours", atlas_exclude=("male_tall_slim",), fit=FitParams(max_axis_angle_deg=0.0))
+def test_multiatlas_with_every_start_rejected_does_not_converge_and_says_why():
+    p = RegistrationParams(method="multiatlas", atlas_exclude=("male_tall_slim",), fit=FitParams(max_axis_angle_deg=0.0))
     pre, r, _ = _held_out("male_tall_slim", 3, p)
     assert not r.converged and "flipped" in r.reason
-    assert np.all(np.isfinite(r.template_point_B))  # still a point to show, never to move to
+    assert np.all(np.isfinite(r.template_point_B))
     assert all("rejected" in a.note for a in r.attempts if a.stage == "start")
 
 

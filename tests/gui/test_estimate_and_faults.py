@@ -29,9 +29,8 @@ def test_reprocess_offline_with_changed_parameters(window, qtbot, tmp_path):
     # simulated profile: the world's patient is a shipped body, so it is left out of the atlases
     assert saved["params"]["exclude_subject"] == "male_stocky"
     info = c.pose["registration_info"]
-    assert info["atlas_excluded"] == ["male_stocky"] and "male_stocky" not in info["atlas_costs_m"]
-    assert "male_stocky" not in info["shape_model"].get("members", [])
-    assert "best atlas" in page.results.text() and "shape model" in page.results.text()
+    assert info["shape_model"]["excluded"] == ["male_stocky"] and "male_stocky" not in info["shape_model"]["bodies"]
+    assert "chest shape model" in page.results.text() and "Predicted error" in page.results.text()
     assert window.viewport.has_layer("shape_model") == bool(info["shape_model"]["used"])
     assert (s.path / "clean.ply").is_file()
     for layer in ("preprocessed", "aligned_template", "probe"):

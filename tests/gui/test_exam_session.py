@@ -24,7 +24,7 @@ def test_exam_on_the_simulated_world_writes_a_session_the_app_opens(window, qtbo
     env["PYTHONPATH"] = str(SRC) + os.pathsep + env.get("PYTHONPATH", "")
     # 5 LiDAR revolutions a calibration pose instead of 10, as the GUI flow test does
     r = subprocess.run([sys.executable, "-m", "echogui", "exam", "--profile", "simulated", "-o", str(out),
-                        "--revolutions", "5"], env=env, capture_output=True, text=True, timeout=840)
+                        "--revolutions", "5", "--population", "tune:8:1"], env=env, capture_output=True, text=True, timeout=840)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "at the pre-contact pose" in r.stdout
     stages = r.stderr.splitlines()
@@ -38,8 +38,9 @@ def test_exam_on_the_simulated_world_writes_a_session_the_app_opens(window, qtbo
     assert any("pre-contact" in e["message"] for e in manifest["events"])
     assert "Qt" not in r.stderr and "Traceback" not in r.stderr
     pose = json.loads((out / "pose.json").read_text())
-    assert pose["converged"] and pose["registration_info"]["atlas_excluded"] == ["male_stocky"]
-    assert manifest["files"]["pose"]["params"]["exclude_subject"] == "male_stocky"
+    # a widened patient (right arm abducted, off-centre, breathing: tests/gui/test_flow.py's)
+    assert pose["converged"] and pose["registration_info"]["shape_model"]["excluded"] == ["tune-08"], pose["reason"]
+    assert manifest["files"]["pose"]["params"]["exclude_subject"] == "tune-08"
 
     assert window.open_session(out)
     c, wz = window.controller, window.wizard

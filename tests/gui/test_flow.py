@@ -153,14 +153,16 @@ def test_bedside_flow_to_the_precontact_pose(window, qtbot):
         assert v.has_layer(layer), layer
     # the default method ends with the chest shape model, shown as its own layer
     assert c.pose["registration_info"]["shape_model"]["used"], c.pose["registration_info"]["shape_model"]
-    assert v.has_layer("shape_model") and "shape model fitted" in est.results.text()
+    assert v.has_layer("shape_model") and "chest shape model" in est.results.text()
+    assert "Predicted error" in est.results.text()
 
     # Review & move: a deliberate confirmation, progress, STOP halts it, then again to arrival
     assert wz.next() and wz.current_step == "review"
     rv = window.pages["review"]
     target_T = rv.target()
     assert devices_envelope_ok(c, target_T)
-    assert "p_S" in rv.pose_label.text() and "shape model fitted" in rv.pose_label.text()
+    assert "p_S" in rv.pose_label.text() and "chest shape model" in rv.pose_label.text()
+    assert "predicted error" in rv.pose_label.text() and " mm (1 σ" in rv.pose_label.text()
     rv.move_button.click()
     assert rv.confirm_box is not None and rv.confirm_box.isVisible()
     rv.confirm_button.click()
@@ -365,3 +367,45 @@ def test_new_sweeps_from_the_precontact_pose_retreat_along_the_probe_axis_first(
     sw.abort_button.click()
     qtbot.waitUntil(lambda: not sw.busy, timeout=60_000)
     assert "sweeps" not in c.failures, c.failures
+
+
+def test_a_widened_patient_reaches_the_precontact_pose(window, qtbot, tmp_path):
+    """A patient of the widened population (a tune-family trial, never validate or test):
+    right arm 50° abducted, 7.5 cm off the bed's midline, breathing 9 mm at 16 a minute. The
+    live world holds it; the app's own sweeps, the default estimate, and the move."""
+    from echogui.core.evaluation import tangential_error
+
+    c, wz = window.controller, window.wizard
+    _fast(window)
+    window.settings.phantom = "tune:8:1"
+    window.apply_settings(window.settings)
+    _connect(window, qtbot)
+    info = c.devices.world.info
+    assert info["phantom"] == "tune-08" and info["posture_family"] == "abducted", info
+    assert info["patient_spec"]["breathing"]["amplitude_m"] > 0.005
+    _reuse_calibration(window, tmp_path)
+    sw = _plan(window, qtbot)
+    sw.start_button.click()
+    qtbot.waitUntil(lambda: (c.raw_cloud is not None and not sw.busy) or "sweeps" in c.failures, timeout=LONG)
+    assert c.sweeps_complete, (c.failures, sw.progress_label.text())
+
+    assert wz.go_to("estimate")
+    est = window.pages["estimate"]
+    est.run_button.click()
+    qtbot.waitUntil(lambda: (c.pose is not None and not est.busy) or "estimate" in c.failures, timeout=LONG)
+    assert c.pose is not None, c.failures
+    assert c.pose["method"] == "ours" and c.pose["converged"], c.pose["reason"]
+    e = tangential_error(np.asarray(c.pose["probe_point_m"]), np.asarray(c.pose["probe_normal"]),
+                         np.asarray(info["pmi_B"]))
+    assert e < 0.020, e  # what converged promises
+
+    assert wz.go_to("review")
+    rv = window.pages["review"]
+    target_T = rv.target()
+    assert devices_envelope_ok(c, target_T)
+    rv.move_button.click()
+    rv.confirm_button.click()
+    qtbot.waitUntil(lambda: c.moved_to_precontact or "review" in c.failures, timeout=180_000)
+    assert c.moved_to_precontact, c.failures
+    qtbot.waitUntil(lambda: c.last_tcp is not None and
+                    np.linalg.norm(c.last_tcp[:3, 3] - target_T[:3, 3]) < 0.003, timeout=10_000)

@@ -3,21 +3,22 @@
 import numpy as np
 
 from echogui.core.geometry import make_T
-from echogui.workflow.report import age_text, calibration_age_text, method_text, number, pose_rows
+from echogui.workflow.report import age_text, calibration_age_text, method_text, number, pose_rows, uncertainty_text
 
 
-def test_method_line_says_whether_the_shape_model_moved_the_point():
-    used = {"method": "ours", "registration_info": {"best_atlas": "male_heavy", "shape_model": {
-        "used": True, "rms_m": 0.0022, "shift_m": 0.0094}}}
-    assert method_text(used) == ("Method ours: best atlas male_heavy; shape model fitted (2.2 mm off the scan), "
-                                 "point moved 9.4 mm from the atlases'")
-    refused = {"method": "ours", "registration_info": {"best_atlas": "template:male", "shape_model": {
-        "used": False, "reason": "only 12 model/scan pairs within 8 mm"}}}
-    assert method_text(refused).endswith("shape model not used: only 12 model/scan pairs within 8 mm")
+def test_method_line_says_how_the_point_was_found():
+    used = {"method": "ours", "registration_info": {"shape_model": {"used": True, "rms_m": 0.0022, "members": 316}}}
+    assert method_text(used) == "Method ours: chest shape model of 316 bodies fitted (2.2 mm off the scan)"
     assert method_text({"method": "paper", "registration_info": {}}) == "Method paper"
     assert method_text({"method": "multiatlas", "registration_info": {"best_atlas": "x"}}) == \
         "Method multiatlas: best atlas x"
     assert method_text({}) == ""
+
+
+def test_predicted_error_is_shown_or_said_to_be_missing():
+    assert uncertainty_text({"method": "ours", "uncertainty_m": 0.0062}) == "6.2 mm (1 σ, along the skin)"
+    assert uncertainty_text({"method": "paper", "uncertainty_m": None}) == "not predicted by method paper"
+    assert uncertainty_text({"method": "paper"}) == "not predicted by method paper"
 
 
 def test_pose_rows_in_mm_and_degrees():

@@ -22,6 +22,9 @@ def add_arguments(p):
     p.add_argument("--serial-port", help="hardware: the C1's serial port (default: auto-detect)")
     p.add_argument("--robot-host", default="192.168.1.10", help="hardware: the UR5e's address")
     p.add_argument("--phantom", help="simulated: the subject on the bed (default: the world's)")
+    p.add_argument("--population", metavar="FAMILY:SUBJECT[:TRIAL]",
+                   help="simulated: a drawn trial of the widened population on the bed instead of --phantom "
+                        "(its posture, placement, build and breathing; e.g. tune:8:1)")
     p.add_argument("--seed", type=int, default=0, help="simulated: the world's seed")
     p.add_argument("--calibration", metavar="CALIBRATION.json", help="reuse this calibration instead of calibrating")
     p.add_argument("--revolutions", type=int, default=0,
@@ -70,12 +73,21 @@ def options_from(args):
             from echogui.core.errors import InputError
 
             raise InputError(f"no phantom named {args.phantom!r} (known: {', '.join(known)})")
+    if args.population is not None:
+        from echogui.core.errors import InputError
+
+        if args.phantom is not None:
+            raise InputError("give --phantom or --population, not both")
+        if DeviceProfile(population=args.population).subject is None:
+            raise InputError(f"--population must be FAMILY:SUBJECT[:TRIAL] of the widened population "
+                             f"(e.g. tune:8:1), got {args.population!r}")
     acquisition = AcquisitionParams()
     if args.revolutions:
         acquisition = dataclasses.replace(acquisition, revolutions_per_pose=args.revolutions)
     hardware = args.profile == "hardware"
     profile = DeviceProfile(kind=args.profile, serial_port=args.serial_port if hardware else None,
-                            robot_host=args.robot_host if hardware else None, phantom=args.phantom, seed=args.seed)
+                            robot_host=args.robot_host if hardware else None, phantom=args.phantom, seed=args.seed,
+                            population=None if hardware else args.population)
     return ExamOptions(profile=profile, acquisition=acquisition,
                        calibration=load_calibration(args.calibration) if args.calibration else None,
                        clearance_m=args.clearance_m, sweep_speed_m_s=sweep_speed, template=args.template,

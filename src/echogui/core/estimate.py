@@ -61,6 +61,24 @@ def load_templates(kind: str, directory=None) -> dict:
     return out
 
 
+def pose_confidence(reg: RegistrationResult, probe: ProbePose, bound_m: float):
+    """(uncertainty_m or None, converged, reason) of the pose. The point put on the scan (p_S,
+    the nearest scan point) is farther from the fitted target by the snap, so the snap along
+    the skin adds to the predicted error in quadrature (a target in a hole of the scan is not
+    found); converged then asks the same bound of the total as the method asked of its own."""
+    if not np.isfinite(reg.uncertainty_m):
+        return None, bool(reg.converged), reg.reason
+    n = probe.normal / np.linalg.norm(probe.normal)
+    d = np.asarray(probe.point_m, float) - np.asarray(reg.template_point_B, float)
+    snap = float(np.linalg.norm(d - (d @ n) * n))
+    total = float(np.hypot(reg.uncertainty_m, snap))
+    bound = bound_m
+    if reg.converged and total > bound:
+        return total, False, (f"predicted error {total * 1000:.0f} mm (more than {bound * 1000:.0f} mm): the scan "
+                              f"point nearest the target is {snap * 1000:.0f} mm from it along the skin")
+    return total, bool(reg.converged), reg.reason
+
+
 def check_axes(head_axis: str, anterior_axis: str) -> None:
     try:
         h, a = parse_axis(head_axis), parse_axis(anterior_axis)
@@ -119,6 +137,7 @@ def estimate(points: np.ndarray, params: EstimateParams = EstimateParams(),
     t0 = time.perf_counter()
     probe = probe_pose(pre.points, reg.template_point_B, params.head_axis, params.anterior_axis, params.probe)
     timings["probe_pose_s"] = time.perf_counter() - t0
+    uncertainty, converged, reason = pose_confidence(reg, probe, reg_params.ours.converged_max_m)
     elapsed = time.perf_counter() - t_start
     timings["total_s"] = elapsed
     timings["total_cpu_s"] = time.process_time() - c_start
@@ -131,10 +150,11 @@ def estimate(points: np.ndarray, params: EstimateParams = EstimateParams(),
         "scale": reg.scale,
         "fitness": reg.fitness,
         "inlier_rmse_m": reg.inlier_rmse_m,
-        "converged": bool(reg.converged),
+        "converged": converged,
         "elapsed_s": elapsed,
         # beyond the contract's minimum
-        "reason": reg.reason,
+        "uncertainty_m": uncertainty,
+        "reason": reason,
         "method": reg_params.method,
         "fitness_direction": reg.fitness_direction,
         "template_point_m": reg.template_point_B,

@@ -58,6 +58,7 @@ class PreprocessParams:
     body_min_height_m: float = 0.04
     bed_support_depth_m: float = 0.15      # no upward-facing surface this close below the bed ...
     bed_max_below_fraction: float = 0.02   # ... beyond this fraction of the coarse cloud
+    bed_sink_m: float = 0.04               # ... except a soft mattress's dip around the body
     bed_margin_m: float = 0.010            # keep points this far above the bed
     # outliers
     sor_neighbours: int = 20
@@ -197,10 +198,17 @@ def find_bed_plane(points: np.ndarray, anterior: np.ndarray, params: PreprocessP
             continue  # a flat patch of chest or the top of something: no body above it
         # Nothing may face up just beneath the bed: that is the bed itself under the top of
         # the arms, or the chest under a plane cut through the body. (The bed's sides lie
-        # beneath it too, but they face sideways.)
+        # beneath it too, but they face sideways.) A soft mattress dips by up to 3 cm where
+        # the body lies, and the dip faces up just beneath the bed's plane (measured: that dip
+        # alone made the floor the bed in 6 of 60 widened trials). So within the dip's depth
+        # only another *plane* beneath counts (the bed under the flat tops of the arms); a
+        # curved dip does not.
         h_sub = sub @ plane[:3] + plane[3]
-        below = (h_sub < -2.0 * params.plane_distance_m) & (h_sub > -params.bed_support_depth_m) & facing
+        below = (h_sub < -params.bed_sink_m) & (h_sub > -params.bed_support_depth_m) & facing
         if np.count_nonzero(below) > params.bed_max_below_fraction * len(sub):
+            continue
+        if any(2.0 * params.plane_distance_m < _offset(plane, anterior) - _offset(other, anterior)
+               < params.bed_support_depth_m for other in candidates):
             continue
         if best is None or _offset(plane, anterior) > _offset(best, anterior):
             best = plane

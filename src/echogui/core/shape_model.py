@@ -39,7 +39,9 @@ from echogui.core.errors import InputError
 @dataclass(frozen=True)
 class ShapeModelParams:
     modes: int = 30                     # principal directions kept (measured on the tune family)
-    prior_weight: float = 1.0           # λ: the Mahalanobis prior on the coefficients
+    prior_weight: float = 40.0          # λ: the Mahalanobis prior on the coefficients (tune family:
+                                        # 1 let the chest slide 10 cm along the trunk by deforming,
+                                        # 40 halved the mean error, 120 was too stiff)
     noise_m: float = 0.003              # σ_r: the residual scale the prior is weighed against
     kernel_m: float = 0.005             # Cauchy width on the point-to-plane residuals
     occlusion_m: float = 0.006          # a scan point this far in front of the model: an occluder

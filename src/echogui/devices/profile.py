@@ -43,6 +43,9 @@ class DeviceProfile:
     # simulated: a widened patient (devices.sim.patient.PatientSpec) for the world to hold;
     # its placement wins over patient_shift_m / patient_yaw_deg unless those are set
     patient: object = None
+    # simulated: a drawn trial of the widened population, 'FAMILY:SUBJECT[:TRIAL]' (the
+    # world's --population: its posture, placement, build and breathing); instead of phantom
+    population: str | None = None
 
     def __post_init__(self):
         if self.kind not in ("simulated", "hardware"):
@@ -55,7 +58,21 @@ class DeviceProfile:
             return None
         if self.patient is not None:
             return self.patient.body
+        if self.population:
+            return _population_body(self.population)
         return self.phantom or DEFAULT_SUBJECT
+
+
+def _population_body(text: str) -> str | None:
+    """The body of a population trial 'FAMILY:SUBJECT[:TRIAL]'; None if the text names none
+    (the world refuses it then, with its own message)."""
+    from echogui.devices.sim.population import FAMILIES, family_bodies
+
+    parts = text.split(":")
+    if len(parts) not in (2, 3) or parts[0] not in FAMILIES or not parts[1].isdigit():
+        return None
+    bodies = family_bodies(parts[0])
+    return bodies[int(parts[1])] if int(parts[1]) < len(bodies) else None
 
 
 class WorldStartError(RuntimeError):
@@ -140,7 +157,9 @@ def start_world(profile: DeviceProfile = DeviceProfile(), timeout_s: float = 30.
     host = profile.robot_host or os.environ.get("ECHOGUI_SIM_HOST") or "127.0.0.1"
     cmd = [sys.executable, "-m", "echogui.devices.sim", "--robot-host", host, "--seed", str(profile.seed),
            "--exit-on-stdin-eof"]
-    if profile.patient is None or tuple(profile.patient_shift_m) != (0.0, 0.0) or profile.patient_yaw_deg != 0.0:
+    if profile.population:
+        cmd += ["--population", profile.population]
+    elif profile.patient is None or tuple(profile.patient_shift_m) != (0.0, 0.0) or profile.patient_yaw_deg != 0.0:
         cmd += ["--patient-shift-m", *map(str, profile.patient_shift_m), "--patient-yaw-deg", str(profile.patient_yaw_deg)]
     if profile.patient is not None:
         cmd += ["--patient-json", json.dumps(profile.patient.to_json())]

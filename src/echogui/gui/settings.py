@@ -78,6 +78,9 @@ class SettingsDialog(QDialog):
         self.robot_host = QLineEdit(settings.robot_host)
         self.phantom = QLineEdit(settings.phantom)
         self.phantom.setPlaceholderText("default subject")
+        self.phantom.setToolTip("A shipped phantom (e.g. female_small), a population body (tune-03) or a drawn "
+                                "trial of the widened population, FAMILY:SUBJECT[:TRIAL] (e.g. tune:3:1: its "
+                                "posture, placement, build and breathing)")
         self.clearance = self._spin(settings.clearance_mm, 20, 400, " mm")
         self.sweep_speed = self._spin(settings.sweep_speed_mm_s, 1, 100, " mm/s")
         self.move_speed = self._spin(settings.move_speed_mm_s, 1, 250, " mm/s")

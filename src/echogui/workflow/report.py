@@ -46,21 +46,27 @@ def calibration_age_text(path: str | Path) -> str:
 
 
 def method_text(pose: dict) -> str:
-    """How the point was found, in one line: the method, the best atlas, and whether the
-    shape model moved it (and if not, why). Empty for methods without atlases."""
+    """How the point was found, in one line: for 'ours' the chest shape model and how well it
+    fitted; for the atlas methods the best atlas; the method's name alone otherwise."""
     info = pose.get("registration_info") or {}
     method = pose.get("method") or ""
-    if not isinstance(info, dict) or "best_atlas" not in info:
+    if not isinstance(info, dict):
         return f"Method {method}" if method else ""
-    text = f"Method {method}: best atlas {info['best_atlas']}"
     sm = info.get("shape_model")
-    if isinstance(sm, dict):
-        if sm.get("used"):
-            text += (f"; shape model fitted ({number(1000 * sm.get('rms_m', np.nan), 1)} mm off the scan), "
-                     f"point moved {number(1000 * sm.get('shift_m', np.nan), 1)} mm from the atlases'")
-        else:
-            text += f"; shape model not used: {sm.get('reason', '?')}"
-    return text
+    if isinstance(sm, dict) and sm.get("used"):
+        return (f"Method {method}: chest shape model of {sm.get('members', '?')} bodies fitted "
+                f"({number(1000 * sm.get('rms_m', np.nan), 1)} mm off the scan)")
+    if "best_atlas" in info:
+        return f"Method {method}: best atlas {info['best_atlas']}"
+    return f"Method {method}" if method else ""
+
+
+def uncertainty_text(pose: dict) -> str:
+    """The predicted error in words: what `converged` promises rests on it."""
+    u = pose.get("uncertainty_m")
+    if u is None or not np.isfinite(float(u)):
+        return f"not predicted by method {pose.get('method') or '?'}"
+    return f"{number(1000 * float(u), 1)} mm (1 σ, along the skin)"
 
 
 def pose_rows(pose: dict, T_pre: np.ndarray | None) -> list[tuple[str, str]]:
@@ -83,6 +89,7 @@ def pose_rows(pose: dict, T_pre: np.ndarray | None) -> list[tuple[str, str]]:
     how = method_text(pose)
     if how:
         rows.append(("method", how.removeprefix("Method ")))
+    rows.append(("predicted error", uncertainty_text(pose)))
     rows.append(("template / scale / fitness",
                  f"{pose.get('template')} / {number(pose.get('scale'), 2)} / {number(pose.get('fitness'), 3)}"))
     return rows

@@ -21,7 +21,9 @@ class AppSettings:
     profile: str = "simulated"  # 'simulated' | 'hardware'
     serial_port: str = ""  # empty = auto-detect the CP210x
     robot_host: str = "192.168.1.10"
-    phantom: str = ""  # simulated world: empty = the world's default subject
+    # simulated world: a shipped phantom or population body by name, or a drawn trial of the
+    # widened population 'FAMILY:SUBJECT[:TRIAL]' (e.g. tune:3:1); empty = the default subject
+    phantom: str = ""
     # the defaults are the workflow's (workflow.exam.ExamOptions), shown in mm
     clearance_mm: float = 1000.0 * ExamOptions.clearance_m  # d_safe between the LiDAR sweep and the body
     # the planner's sweep speed (core.planning.DEFAULT_SWEEP_SPEED_M_S, which says why 50 mm/s)
@@ -48,8 +50,11 @@ class AppSettings:
     def device_profile(self) -> DeviceProfile:
         # Simulated: the world picks its loopback host; the robot IP only applies to hardware.
         hardware = self.profile == "hardware"
+        trial = ":" in self.phantom
         return DeviceProfile(kind=self.profile, serial_port=self.serial_port or None,
-                             robot_host=self.robot_host if hardware else None, phantom=self.phantom or None)
+                             robot_host=self.robot_host if hardware else None,
+                             phantom=None if trial else (self.phantom or None),
+                             population=self.phantom if trial else None)
 
     def acquisition_params(self) -> AcquisitionParams:
         """devices.acquisition.AcquisitionParams with the operator's overrides (0 = its default)."""

@@ -42,3 +42,19 @@ def test_the_worlds_scene_breathes_at_the_emission_time():
     r = [w.scene.cast(o[None], d[None], times_s=t).distance_m[0] for t in (t0, t0 + period / 2)]
     assert r[1] - r[0] == pytest.approx(w.patient.pmi_breathing_amplitude_m, abs=3e-4)
     assert w.patient.pmi_breathing_amplitude_m > 0.004
+
+
+def test_a_population_trial_named_in_the_settings_is_the_worlds_patient():
+    from echogui.devices.sim.trials import draw_trial
+    from echogui.workflow.settings import AppSettings
+
+    profile = AppSettings(phantom="tune:8:1").device_profile()
+    assert profile.population == "tune:8:1" and profile.phantom is None and profile.subject == "tune-08"
+    h = start_world(DeviceProfile(robot_host=HOST.removesuffix(".1") + ".2", population=profile.population),
+                    timeout_s=60.0)
+    try:
+        assert PatientSpec.from_json(h.info["patient_spec"]) == draw_trial("tune", 8, 1).patient_spec
+    finally:
+        assert h.stop() == 0
+    # a trial that names no body is the world's to refuse, with its own message
+    assert DeviceProfile(population="tune:99").subject is None

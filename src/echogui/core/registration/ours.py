@@ -7,9 +7,13 @@ scan shows, from starts the scan's own geometry gives.
    by the yaw, at head-axis positions every ``start_step_m`` along the trunk and at lateral
    offsets; each refined by a rigid fit of the mean shape on a coarse copy of the scan and
    scored by the model's truncated distance to the scan.
-3. The best ``refine`` distinct starts get the full fit (pose and shape, occluders in front of
-   the skin left out); the lowest score wins.
+3. The best ``refine`` distinct starts are fitted by a stiff model (``locate_modes``
+   directions: it decides where the chest is); the best of those is given the full model
+   (pose and shape, occluders in front of the skin left out), held near that pose.
 4. The PMI is the fitted model's; ``probe_pose`` puts it on the scan.
+5. The predicted error (``placement_uncertainty``): how far the point could as well be,
+   from every placement the search scored; ``converged`` is that prediction within
+   ``OursParams.converged_max_m`` (core.estimate adds the snap onto the scan).
 """
 
 from __future__ import annotations
@@ -153,13 +157,13 @@ def register_ours(template, cands, ctx: ScanContext, params: RegistrationParams)
                                     f"chest at {vc * 100:+.0f} cm, lateral {lat * 100:+.0f} cm: score {s * 1000:.1f} mm"
                                     + (f"; rejected: {why}" if why else "")))
             if not why:
-                scored.append((s, vc, lat, f.T_B_P))
+                scored.append((s, vc, lat, f.T_B_P, f.point_B))
     tm["starts_s"] = time.perf_counter() - t0
     if not scored:
         return _failed(ctx, "the chest model could not be placed on the trunk", attempts, frame)
     scored.sort(key=lambda x: x[0])
     chosen = []
-    for s, vc, lat, T in scored:
+    for s, vc, lat, T, _ in scored:
         if all(np.linalg.norm(T[:3, 3] - c[3][:3, 3]) > op.distinct_m for c in chosen):
             chosen.append((s, vc, lat, T))
         if len(chosen) >= op.refine:
@@ -201,21 +205,64 @@ def register_ours(template, cands, ctx: ScanContext, params: RegistrationParams)
         return _failed(ctx, "the chest model fit failed from every start", attempts, frame)
     fits.sort(key=lambda x: x[0])
     score, best, vc = fits[0]
+    alternatives = [(x[0], x[1].point_B) for x in located] + [(x[0], x[4]) for x in scored]
+    uncertainty, evidence = placement_uncertainty(best.point_B, f_loc.point_B, s_loc, alternatives, frame.anterior, op)
+    converged = uncertainty <= op.converged_max_m
+    reason = "" if converged else (
+        f"predicted error {uncertainty * 1000:.0f} mm (more than {op.converged_max_m * 1000:.0f} mm): "
+        + evidence["why"])
     gender = model.gender(best.coefficients)
     sex = "male" if gender >= 0.5 else "female"
     f_icp, rmse = tb.fitness(best.vertices_B, ctx.tree, params.fit.icp_distance_m)
     info = {"torso": {"midline_a_m": frame.midline_a_m, "yaw_deg": float(np.degrees(frame.yaw_rad)),
                       "top_m": frame.top_m, "head_range_m": list(frame.head_range_m), "width_m": frame.width_m},
             "shape_model": {"used": True, "members": len(model.members), "modes": len(model.sd),
+                            "bodies": sorted({n.split("~")[0] for n in model.members}),
+                            "excluded": list(params.excluded()),
                             "coefficients": best.coefficients, "rms_m": best.rms_m, "coverage": best.coverage,
                             "cost": best.cost, "T_B_P": best.T_B_P, "vertices_B": best.vertices_B,
                             "pmi_cov_B": best.pmi_cov_B, "n_pairs": best.n_pairs},
-            "score_m": score, "scores_m": [x[0] for x in located], "fit_points_B": [x[1].point_B for x in located],
-            "gender": gender, "timings_s": tm, "selection_cost_m": score}
+            "score_m": score, "scores_m": [x[0] for x in located],
+            "start_scores_m": [x[0] for x in scored], "start_points_B": [x[4] for x in scored], "fit_points_B": [x[1].point_B for x in located],
+            "gender": gender, "timings_s": tm, "selection_cost_m": score, "evidence": evidence}
     tm["total_s"] = time.perf_counter() - t_start
-    return RegistrationResult(T_B_template=best.T_B_P, scale=1.0, fitness=f_icp, inlier_rmse_m=rmse, converged=True,
-                              reason="", attempts=attempts, template_point_B=best.point_B,
-                              aligned_points=best.vertices_B, template=sex, method="ours", info=info)
+    return RegistrationResult(T_B_template=best.T_B_P, scale=1.0, fitness=f_icp, inlier_rmse_m=rmse,
+                              converged=bool(converged), reason=reason, attempts=attempts,
+                              template_point_B=best.point_B, aligned_points=best.vertices_B, template=sex,
+                              method="ours", info=info, uncertainty_m=float(uncertainty))
+
+
+def placement_uncertainty(point, located_point, best_score, alternatives, normal, op) -> tuple[float, dict]:
+    """The predicted error of the PMI along the skin (m) and the evidence it rests on.
+
+    Three parts, added in quadrature: the model's own error on a chest it sees whole
+    (``floor_m``); how far the full shape fit moved the point from where the stiff model had
+    located it (a shape the stiff model could not explain); and how far the point could as
+    well be: every other placement the search found (the refined starts and the coarse
+    ones) weighted by how nearly it scored as well, exp(-(s - s_best)/T), its distance along
+    the skin averaged in quadrature. A chest that two places explain equally well is not
+    found, however good either fit is: that is the failure the fit's own statistics cannot
+    see (its Gauss-Newton covariance was 1.1-1.4 mm on every tune trial, right or 10 cm off)."""
+    n = normal / np.linalg.norm(normal)
+
+    def along_skin(x):
+        d = np.asarray(x, float) - point
+        return float(np.linalg.norm(d - (d @ n) * n))
+
+    shift = along_skin(located_point)
+    w, d2 = [], []
+    for s, p in alternatives:
+        w.append(np.exp(-max(s - best_score, 0.0) / op.score_temperature_m))
+        d2.append(along_skin(p) ** 2)
+    w, d2 = np.asarray(w), np.asarray(d2)
+    spread = float(np.sqrt(np.sum(w * d2) / (1.0 + np.sum(w)))) if len(w) else 0.0
+    total = float(np.sqrt(op.floor_m ** 2 + shift ** 2 + spread ** 2))
+    parts = {"floor": op.floor_m, "shape shift": shift, "other placements": spread}
+    main = max(("shape shift", "other placements"), key=lambda k: parts[k])
+    why = {"shape shift": f"the full shape moved the point {shift * 1000:.0f} mm from where the chest was located",
+           "other placements": f"the chest fits about as well {spread * 1000:.0f} mm away along the skin"}[main]
+    return total, {"floor_m": op.floor_m, "shape_shift_m": shift, "placement_spread_m": spread,
+                   "alternatives": int(len(w)), "normal_B": n, "why": why}
 
 
 def _failed(ctx, reason, attempts, frame=None) -> RegistrationResult:

@@ -32,3 +32,6 @@ class RegistrationResult:
     method: str = ""
     fitness_direction: str = "template->scan"
     info: dict = field(default_factory=dict)
+    # the predicted 1-sigma error of the target along the skin (m); NaN for the methods that
+    # do not predict it (the paper's and the other reference methods)
+    uncertainty_m: float = float("nan")

@@ -21,7 +21,7 @@ from PySide6.QtWidgets import (
 from echogui.gui.pages.base import Page, wrapped_label
 from echogui.gui.workers import Step
 from echogui.workflow.estimate import estimate_params, run_estimate
-from echogui.workflow.report import method_text, number
+from echogui.workflow.report import method_text, number, uncertainty_text
 
 AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
 LAYERS = (("raw", "raw cloud"), ("preprocessed", "preprocessed"), ("aligned_template", "aligned template"),
@@ -188,6 +188,9 @@ class EstimatePage(Page):
         how = method_text(pose)
         if how:
             lines.append(how)
+        lines.append(f"Predicted error of p_S: {uncertainty_text(pose)}")
+        if not pose.get("converged") and pose.get("reason"):
+            lines.append(f"Not converged: {pose['reason']}")
         timings = r.timings if r is not None else None
         if timings:
             # the stages, not every sub-step and CPU counter (those are in the session's pose.json)
