@@ -23,24 +23,41 @@ def test_exam_on_the_simulated_world_writes_a_session_the_app_opens(window, qtbo
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "QT_QPA_PLATFORM")}
     env["PYTHONPATH"] = str(SRC) + os.pathsep + env.get("PYTHONPATH", "")
     # 5 LiDAR revolutions a calibration pose instead of 10, as the GUI flow test does
+    # A widened patient (right arm 50° abducted, 7.5 cm off-centre, breathing: test_flow.py's).
+    # Its live captures differ run to run (real-time timing) and put the predicted error at
+    # 9-11 mm, around the 11 mm bound: either outcome is legitimate and each is checked.
     r = subprocess.run([sys.executable, "-m", "echogui", "exam", "--profile", "simulated", "-o", str(out),
-                        "--revolutions", "5", "--population", "tune:8:1"], env=env, capture_output=True, text=True, timeout=840)
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert "at the pre-contact pose" in r.stdout
+                        "--revolutions", "5", "--population", "tune:8:1"], env=env, capture_output=True, text=True,
+                       timeout=840)
+    assert r.returncode in (0, 3), r.stderr[-3000:]
+    pose = json.loads((out / "pose.json").read_text())
+    converged = r.returncode == 0
+    assert pose["converged"] is converged and pose["method"] == "ours"
     stages = r.stderr.splitlines()
     for stage in ("echogui exam: starting the simulated world", "echogui exam: recording pose 20/20",
                   "echogui exam: solving", "echogui exam: sweep 2/2", "echogui exam: reconstructing",
-                  "echogui exam: registration", "echogui exam: arrived"):
+                  "echogui exam: registration"):
         assert stage in stages, (stage, stages[-10:])
     manifest = json.loads((out / "session.json").read_text())
     assert manifest["files"]["sweeps"]["complete"] is True
     assert {"calibration_capture", "calibration", "sweeps", "raw_cloud", "clean_cloud", "pose"} <= set(manifest["files"])
-    assert any("pre-contact" in e["message"] for e in manifest["events"])
     assert "Qt" not in r.stderr and "Traceback" not in r.stderr
-    pose = json.loads((out / "pose.json").read_text())
-    # a widened patient (right arm abducted, off-centre, breathing: tests/gui/test_flow.py's)
-    assert pose["converged"] and pose["registration_info"]["shape_model"]["excluded"] == ["tune-08"], pose["reason"]
-    assert manifest["files"]["pose"]["params"]["exclude_subject"] == "tune-08"
+    from echogui.core.registration.params import OursParams
+
+    bound = OursParams().converged_max_m
+    if converged:
+        # converged: the prediction is within the bound, and the arm went to the pose
+        assert pose["uncertainty_m"] <= bound and pose["reason"] == ""
+        assert "at the pre-contact pose" in r.stdout and "echogui exam: arrived" in stages
+        assert any("pre-contact" in e["message"] for e in manifest["events"])
+    else:
+        # not converged: says why, and the arm did not move to it
+        assert pose["uncertainty_m"] > bound and "predicted error" in pose["reason"]
+        assert "not converged" in r.stderr and "echogui exam: arrived" not in stages
+        assert not any("pre-contact" in e["message"] for e in manifest["events"])
+    # a population body is in no model: nothing left out
+    assert pose["registration_info"]["shape_model"]["excluded"] == []
+    assert manifest["files"]["pose"]["params"]["exclude_subject"] is None
 
     assert window.open_session(out)
     c, wz = window.controller, window.wizard

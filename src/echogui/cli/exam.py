@@ -78,7 +78,11 @@ def options_from(args):
 
         if args.phantom is not None:
             raise InputError("give --phantom or --population, not both")
-        if DeviceProfile(population=args.population).subject is None:
+        from echogui.devices.sim.population import FAMILIES, family_bodies
+
+        parts = args.population.split(":")
+        if (len(parts) not in (2, 3) or parts[0] not in FAMILIES or not all(x.isdigit() for x in parts[1:])
+                or int(parts[1]) >= len(family_bodies(parts[0]))):
             raise InputError(f"--population must be FAMILY:SUBJECT[:TRIAL] of the widened population "
                              f"(e.g. tune:8:1), got {args.population!r}")
     acquisition = AcquisitionParams()

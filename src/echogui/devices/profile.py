@@ -59,20 +59,12 @@ class DeviceProfile:
         if self.patient is not None:
             return self.patient.body
         if self.population:
-            return _population_body(self.population)
+            # a population body is in no atlas and no shape model: nothing to leave out (the
+            # world names it in its ready line; importing the simulator here would take it
+            # into the GUI's process)
+            return None
         return self.phantom or DEFAULT_SUBJECT
 
-
-def _population_body(text: str) -> str | None:
-    """The body of a population trial 'FAMILY:SUBJECT[:TRIAL]'; None if the text names none
-    (the world refuses it then, with its own message)."""
-    from echogui.devices.sim.population import FAMILIES, family_bodies
-
-    parts = text.split(":")
-    if len(parts) not in (2, 3) or parts[0] not in FAMILIES or not parts[1].isdigit():
-        return None
-    bodies = family_bodies(parts[0])
-    return bodies[int(parts[1])] if int(parts[1]) < len(bodies) else None
 
 
 class WorldStartError(RuntimeError):

@@ -6,7 +6,7 @@ import os
 import numpy as np
 import pytest
 
-from echogui.devices.profile import DeviceProfile, start_world
+from echogui.devices.profile import DeviceProfile, WorldStartError, start_world
 from echogui.devices.sim.breathing import Breathing
 from echogui.devices.sim.patient import PatientSpec, Placement, realize
 from echogui.devices.sim.posture import ArmPose, Posture
@@ -49,12 +49,15 @@ def test_a_population_trial_named_in_the_settings_is_the_worlds_patient():
     from echogui.workflow.settings import AppSettings
 
     profile = AppSettings(phantom="tune:8:1").device_profile()
-    assert profile.population == "tune:8:1" and profile.phantom is None and profile.subject == "tune-08"
+    # a population body is in no atlas or shape model: no subject to leave out
+    assert profile.population == "tune:8:1" and profile.phantom is None and profile.subject is None
     h = start_world(DeviceProfile(robot_host=HOST.removesuffix(".1") + ".2", population=profile.population),
                     timeout_s=60.0)
     try:
+        assert h.info["phantom"] == "tune-08"
         assert PatientSpec.from_json(h.info["patient_spec"]) == draw_trial("tune", 8, 1).patient_spec
     finally:
         assert h.stop() == 0
     # a trial that names no body is the world's to refuse, with its own message
-    assert DeviceProfile(population="tune:99").subject is None
+    with pytest.raises(WorldStartError, match="family tune has subjects 0..9, not 99"):
+        start_world(DeviceProfile(robot_host=HOST.removesuffix(".1") + ".3", population="tune:99"), timeout_s=60.0)
