@@ -388,23 +388,10 @@ def _reachable(T_B_C, T_F_C, min_wrist_deg: float = 20.0, min_elbow_deg: float =
                 and np.hypot(*kin.wrist_centre(T_B_F)[:2]) > min_radius_m)
 
 
-def calibration_poses(board_T_B: np.ndarray = DEFAULT_LAYOUT.board_T_B, n: int = 20,
-                      standoff_m: tuple | None = None, seed: int = 0,
-                      T_C_L: np.ndarray = NOMINAL_T_C_L, board_size_m=(0.6, 0.9),
-                      sector_deg=SECTOR_DEG, T_F_C: np.ndarray = NOMINAL_T_F_C,
-                      params: CalibrationPlanParams | None = None) -> np.ndarray:
-    """K = n diverse TCP poses T_B_C over the board, (n,4,4).
-
-    Candidates: the sector's centre ray aimed at a random point of the board's central area
-    from a random stand-off, the scan line yawed up to ±`yaw_deg` and the LiDAR tilted up to
-    ±`tilt_deg` about two axes (within its scan plane, and out of it). A candidate is kept when
-    the whole sector lands on the board (margins, incidence), the tip clears the board, and
-    the UR5e can reach it. From those, n are chosen greedily for the largest information
-    (D-optimal: each pick maximises log det of the accumulated J^T J of the plane residuals),
-    then ordered as a short tour. Raises ValueError when fewer than n candidates survive or the
-    result fails the predicted-uncertainty check (`predicted_uncertainty`).
-    """
-    p = params or CalibrationPlanParams()
+def _calibration_candidates(board_T_B, standoff_m, seed, T_C_L, board_size_m, sector_deg, T_F_C,
+                            p: CalibrationPlanParams) -> list:
+    """Random TCP poses over the board that see it with the whole sector and that the arm
+    reaches (`calibration_poses`' candidates; same seed, same candidates)."""
     lo, hi = standoff_m if standoff_m is not None else p.standoff_m
     rng = np.random.default_rng(seed)
     board_T_B = np.asarray(board_T_B, dtype=float)
@@ -435,6 +422,28 @@ def calibration_poses(board_T_B: np.ndarray = DEFAULT_LAYOUT.board_T_B, n: int =
         if not _reachable(T_B_C, T_F_C):
             continue
         cands.append(T_B_C)
+    return cands
+
+
+def calibration_poses(board_T_B: np.ndarray = DEFAULT_LAYOUT.board_T_B, n: int = 20,
+                      standoff_m: tuple | None = None, seed: int = 0,
+                      T_C_L: np.ndarray = NOMINAL_T_C_L, board_size_m=(0.6, 0.9),
+                      sector_deg=SECTOR_DEG, T_F_C: np.ndarray = NOMINAL_T_F_C,
+                      params: CalibrationPlanParams | None = None) -> np.ndarray:
+    """K = n diverse TCP poses T_B_C over the board, (n,4,4).
+
+    Candidates: the sector's centre ray aimed at a random point of the board's central area
+    from a random stand-off, the scan line yawed up to ±`yaw_deg` and the LiDAR tilted up to
+    ±`tilt_deg` about two axes (within its scan plane, and out of it). A candidate is kept when
+    the whole sector lands on the board (margins, incidence), the tip clears the board, and
+    the UR5e can reach it. From those, n are chosen greedily for the largest information
+    (D-optimal: each pick maximises log det of the accumulated J^T J of the plane residuals),
+    then ordered as a short tour. Raises ValueError when fewer than n candidates survive or the
+    result fails the predicted-uncertainty check (`predicted_uncertainty`).
+    """
+    p = params or CalibrationPlanParams()
+    board_T_B = np.asarray(board_T_B, dtype=float)
+    cands = _calibration_candidates(board_T_B, standoff_m, seed, T_C_L, board_size_m, sector_deg, T_F_C, p)
     if len(cands) < n:
         raise ValueError(f"only {len(cands)} reachable poses see the board with the whole sector "
                          f"(need {n}): move the board closer or widen the stand-off range")
@@ -533,3 +542,168 @@ def calibration_tour(poses: np.ndarray, T_start: np.ndarray | None = None, speed
     if T_start is not None:
         order = order[1:] - 1
     return order
+
+
+# ---------------------------------------------------------------------------------------
+# calibration pose sequence chosen for information per second
+
+# The fast plan's candidates tilt further than calibration_poses' (40 instead of 25 deg): the
+# translation along the probe axis (about the board normal, where the plane offset absorbs it)
+# is only seen through tilts, and it is the weakest direction of the 25 deg set.
+FAST_PLAN_PARAMS = CalibrationPlanParams(tilt_deg=40.0, n_candidates=900)
+
+# What the fast calibration stops on, per axis: each below the worst axis of the 20-pose,
+# 10-revolution D-optimal set it replaces (predicted 0.10 / 0.31 / 0.55 mm and 0.024 / 0.071 /
+# 0.008 deg), so no direction is known worse than before.
+TARGET_SIGMA_TRANSLATION_M = 0.45e-3
+TARGET_SIGMA_ROTATION_DEG = 0.07
+
+
+@dataclass(frozen=True)
+class TransferModel:
+    """How long the robot takes between two calibration poses, for planning only (the gate's
+    approved motions are what runs): a trapezoid over the translation at the transfer speed
+    and acceleration, or over the tool's rotation at `rot_speed_rad_s` when that is longer, and
+    `overhead_s` a pose (arrival, settle, the wait for the LiDAR's next revolution start)."""
+
+    speed_m_s: float = 0.25
+    acc_m_s2: float = 1.2
+    rot_speed_rad_s: float = 1.0
+    rot_acc_rad_s2: float = 2.0
+    overhead_s: float = 0.25
+    revolution_s: float = 0.1  # the C1 at 10 Hz
+
+    def hop_s(self, T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
+        """Seconds from T_a (4,4) to each of T_b (n,4,4)."""
+        T_b = np.asarray(T_b, float).reshape(-1, 4, 4)
+        d = np.linalg.norm(T_b[:, :3, 3] - T_a[:3, 3], axis=1)
+        rel = np.einsum("ji,njk->nik", T_a[:3, :3], T_b[:, :3, :3])
+        ang = np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0))
+        return np.maximum(_trapezoid_s(d, self.speed_m_s, self.acc_m_s2),
+                          _trapezoid_s(ang, self.rot_speed_rad_s, self.rot_acc_rad_s2))
+
+
+def _trapezoid_s(L, v, a):
+    L = np.asarray(L, float)
+    return np.where(v * v / a >= L, 2.0 * np.sqrt(L / a), L / v + v / a)
+
+
+@dataclass(frozen=True)
+class CalibrationPlan:
+    """Calibration poses in visit order, each chosen for the most information per second of
+    robot time (`calibration_plan`). `predicted[k]` is the predicted 1-sigma after the first
+    k + 1 poses at the plan's revolutions and the sensor's nominal noise (None before the
+    extrinsic is determined); `seconds[k]` the planned cost of pose k (move + recording)."""
+
+    poses: np.ndarray
+    revolutions: int
+    predicted: list
+    seconds: np.ndarray
+    samples_per_revolution: int
+
+    def poses_needed(self, sigma_translation_m: float, sigma_rotation_deg: float) -> int | None:
+        """How many poses the plan needs for the targets at the nominal noise (None: not reached)."""
+        for k, pr in enumerate(self.predicted):
+            if pr is not None and meets_targets(pr, sigma_translation_m, sigma_rotation_deg):
+                return k + 1
+        return None
+
+
+def meets_targets(pred: dict, sigma_translation_m: float, sigma_rotation_deg: float) -> bool:
+    return bool(np.all(np.asarray(pred["sigma_translation_m"]) <= sigma_translation_m)
+                and np.all(np.asarray(pred["sigma_rotation_deg"]) <= sigma_rotation_deg))
+
+
+_INFO_SCALE = np.array([0.3] * 3 + [1.0] * 3 + [0.3, 0.3, 1.0])  # rotations as mm at 0.3 m
+
+
+def pose_information(T_B_C, board_T_B, T_C_L=NOMINAL_T_C_L, board_size_m=(0.6, 0.9), sector_deg=SECTOR_DEG,
+                     n_samples: float = 120.0, range_sigma_m: float = 0.0025) -> np.ndarray:
+    """J^T J / sigma^2 (9x9) of one pose's plane residuals for `n_samples` returns on the
+    board at range noise `range_sigma_m`: the information it adds about (T_C_L, plane)."""
+    J = _plane_jacobian(np.asarray(T_B_C, float), T_C_L, board_T_B, board_size_m, sector_deg, 60)
+    return J.T @ J * (float(n_samples) / len(J)) / range_sigma_m ** 2
+
+
+def sigma_from_information(H: np.ndarray) -> dict | None:
+    """The 1-sigma of rotation (deg) and translation (m) of T_C_L from the information H of
+    the poses so far (None while H is singular: the extrinsic is not determined yet)."""
+    Hs = H / np.outer(_INFO_SCALE, _INFO_SCALE)
+    w = np.linalg.eigvalsh(Hs)
+    if w[0] <= w[-1] * 1e-12:
+        return None
+    sig = np.sqrt(np.clip(np.diag(np.linalg.inv(H)), 0.0, None))
+    return {"sigma_rotation_deg": np.degrees(sig[0:3]), "sigma_translation_m": sig[3:6]}
+
+
+def _worst_ratio(H: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """max over the six extrinsic axes of (sigma / target)^2 for a stack of information
+    matrices (..., 9, 9); inf where one is singular."""
+    with np.errstate(all="ignore"):
+        try:
+            cov = np.linalg.inv(H)
+        except np.linalg.LinAlgError:
+            return np.full(H.shape[:-2], np.inf)
+    var = np.diagonal(cov, axis1=-2, axis2=-1)[..., :6]
+    r = np.max(var / target ** 2, axis=-1)
+    return np.where(np.isfinite(r) & (np.min(var, axis=-1) > 0), r, np.inf)
+
+
+def calibration_plan(board_T_B: np.ndarray = DEFAULT_LAYOUT.board_T_B, T_start: np.ndarray | None = None, *,
+                     n_max: int = 14, revolutions: int = 15, seed: int = 0, T_C_L: np.ndarray = NOMINAL_T_C_L,
+                     board_size_m=(0.6, 0.9), sector_deg=SECTOR_DEG, T_F_C: np.ndarray = NOMINAL_T_F_C,
+                     params: CalibrationPlanParams = FAST_PLAN_PARAMS, transfer: TransferModel = TransferModel(),
+                     samples_per_revolution: int = 120,
+                     target_sigma_translation_m: float = TARGET_SIGMA_TRANSLATION_M,
+                     target_sigma_rotation_deg: float = TARGET_SIGMA_ROTATION_DEG,
+                     time_weight: float = 0.5) -> CalibrationPlan:
+    """Up to `n_max` calibration poses in the order they are visited, from `T_start` (where
+    the robot is), each the candidate (`calibration_poses`' generator, tilted up to
+    `params.tilt_deg`) that buys the most information per second of robot time: the transfer
+    from the previous pose (`transfer`) plus `revolutions` LiDAR revolutions. Until the
+    extrinsic is determined "information" is the gain in log det (D-optimal); from then on it
+    is the drop of the worst axis' (sigma / target)^2, the quantity the capture stops on
+    (core.calibration_schedule), so the plan aims at the weakest direction instead of
+    sharpening the strong ones. The tail of the plan is a reserve the capture only visits
+    when the measured noise is worse than the nominal.
+
+    `time_weight` is the exponent on the seconds (1: information per second; 0: ignore the
+    robot's time). 0.5 measured best: at 1 the plan hops to near poses that add little and
+    needs 14 poses (39 s) for the targets, at 0.5 nine (25 s), against 47 s for the 20-pose
+    set (TransferModel's estimate; the GUI measured 45 s for it). Logged in
+    benchmarks/gui_flow.py."""
+    p = params
+    board_T_B = np.asarray(board_T_B, dtype=float)
+    cands = np.array(_calibration_candidates(board_T_B, None, seed, T_C_L, board_size_m, sector_deg, T_F_C, p))
+    if len(cands) < n_max:
+        raise ValueError(f"only {len(cands)} reachable poses see the board with the whole sector "
+                         f"(need {n_max}): move the board closer or widen the stand-off range")
+    n_per_pose = samples_per_revolution * revolutions
+    infos = np.array([pose_information(T, board_T_B, T_C_L, board_size_m, sector_deg, n_per_pose, p.range_sigma_m)
+                      for T in cands])
+    S = 1.0 / np.outer(_INFO_SCALE, _INFO_SCALE)
+    target = np.r_[[np.radians(target_sigma_rotation_deg)] * 3, [target_sigma_translation_m] * 3]
+    record_s = transfer.overhead_s + revolutions * transfer.revolution_s
+    # a prior far below one pose's information: log det is defined from the first pose on
+    H = np.eye(9) * 1e-9 * float(np.median(np.trace(infos, axis1=1, axis2=2)))
+    H0 = H.copy()
+    free = np.ones(len(cands), bool)
+    prev = None if T_start is None else np.asarray(T_start, float)
+    chosen, seconds, predicted = [], [], []
+    for _ in range(n_max):
+        stack = H[None] + infos
+        now = _worst_ratio(H - H0, target) if chosen else np.inf
+        if np.isfinite(now):
+            gain = now - _worst_ratio(stack - H0[None], target)
+        else:
+            gain = np.linalg.slogdet(stack * S[None])[1] - np.linalg.slogdet(H * S)[1]
+        move = np.zeros(len(cands)) if prev is None else transfer.hop_s(prev, cands)
+        score = np.where(free, gain / (move + record_s) ** time_weight, -np.inf)
+        best = int(np.argmax(score))
+        chosen.append(best)
+        seconds.append(float(move[best] + record_s))
+        free[best] = False
+        H = H + infos[best]
+        prev = cands[best]
+        predicted.append(sigma_from_information(H - H0))
+    return CalibrationPlan(cands[chosen], int(revolutions), predicted, np.asarray(seconds), samples_per_revolution)

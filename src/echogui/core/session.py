@@ -38,6 +38,8 @@ VERSION = 1
 FILES = {
     "calibration_capture": "calibration_capture.npz",
     "calibration": "calibration.json",
+    "calibration_check_capture": "calibration_check_capture.npz",  # the quick check's poses
+    "calibration_check": "calibration_check.json",  # its verdict on the stored calibration
     "sweeps": "sweeps.npz",
     "raw_cloud": "raw.ply",
     "clean_cloud": "clean.ply",
@@ -187,6 +189,13 @@ class Session:
     def save_calibration_capture(self, arrays: dict) -> Path:
         return self._save_npz("calibration_capture", arrays)
 
+    def save_calibration_check_capture(self, arrays: dict) -> Path:
+        return self._save_npz("calibration_check_capture", arrays)
+
+    def save_calibration_check(self, check: dict) -> Path:
+        io.write_json_atomic(self.file("calibration_check"), check)
+        return self._record("calibration_check", passed=bool(check.get("passed")))
+
     def save_sweep_capture(self, arrays: SweepCapture | dict, complete: bool = True) -> Path:
         """Called repeatedly while sweeping (incremental saves) and once at the end; an
         aborted sweep stays on disk marked `complete: false`."""
@@ -279,7 +288,7 @@ class Session:
         want = self.manifest["files"][kind].get("sha256")
         if want and _sha256(p) != want:
             raise InputError(f"{kind} file changed or is corrupt (checksum differs from the manifest)", p)
-        if kind == "calibration_capture":
+        if kind in ("calibration_capture", "calibration_check_capture"):
             io.load_calibration_capture(p)
         elif kind == "sweeps":
             io.load_sweep_capture(p)

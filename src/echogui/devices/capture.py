@@ -114,7 +114,8 @@ def _held_pose(robot: Robot, t0: float, t1: float, params: AcquisitionParams, k:
 
 def calibrate_capture(robot: Robot, lidar: Lidar, envelope: SafetyEnvelope, poses: np.ndarray, session=None,
                       progress: ProgressFn | None = None, stop: threading.Event | None = None,
-                      params: AcquisitionParams = AcquisitionParams()) -> dict:
+                      params: AcquisitionParams = AcquisitionParams(), schedule=None,
+                      purpose: str = "calibration") -> dict:
     """Visit the K calibration poses, record `revolutions_per_pose` LiDAR revolutions at
     each, and return the contract calibration capture, saved to the session after every pose.
 
@@ -122,15 +123,24 @@ def calibrate_capture(robot: Robot, lidar: Lidar, envelope: SafetyEnvelope, pose
     a degenerate plan raises DegenerateCalibrationError with its findings and advice) and
     every pose against the envelope (PlanRefused). `tcp_poses` are the poses the robot
     reported while recording, not the planned ones.
+
+    `schedule` (core.calibration_schedule.CalibrationSchedule): how many revolutions each pose
+    records (`revolutions(k)`), shown each recorded pose (`observe`), and asked after each
+    whether the capture is `enough()`: then the tour ends there. `purpose="check"`: the quick
+    check of a stored calibration (a few poses, no diversity requirement, saved as the
+    session's check capture).
     """
     poses = np.asarray(poses, dtype=float)
     if poses.ndim != 3 or poses.shape[1:] != (4, 4) or not np.all(np.isfinite(poses)):
         raise PlanRefused(f"calibration poses must be a finite (K,4,4) array, got shape {poses.shape}")
     cal = params.calibration or CalibrationParams()
     nominal = None if cal.nominal_T_C_L is None else np.asarray(cal.nominal_T_C_L, float)
-    report = check_pose_diversity(poses, cal, nominal)
-    if not report.ok:
-        raise DegenerateCalibrationError(f"calibration plan refused before moving: {report.message()}")
+    if purpose == "calibration":
+        report = check_pose_diversity(poses, cal, nominal)
+        if not report.ok:
+            raise DegenerateCalibrationError(f"calibration plan refused before moving: {report.message()}")
+    save = None if session is None else (session.save_calibration_capture if purpose == "calibration"
+                                         else session.save_calibration_check_capture)
     _check_poses_in_envelope(envelope, poses)
     K = len(poses)
     tcp, idx, ang, rng, qual = [], [], [], [], []
@@ -160,21 +170,26 @@ def calibrate_capture(robot: Robot, lidar: Lidar, envelope: SafetyEnvelope, pose
             notify(progress, f"moving to pose {k + 1}/{K}", k / K)
             st = robot.state()
             motions = tour[k]
-            if not starts_at(motions[0], st):  # not where the plan expected it: plan from here
+            if motions and not starts_at(motions[0], st):  # not where the plan expected it: plan from here
                 motions = plan_transfer(envelope, st.T_B_C, st.q, T, params)
             run_motions(robot, motions, stop, params, on_tick=lambda: _drain(lidar))
             t_settle = _settle(lidar, stop, params.settle_s, 0.01)
             notify(progress, f"recording pose {k + 1}/{K}", (k + 0.5) / K)
-            rec = _record_revolutions(robot, lidar, stop, params.revolutions_per_pose, t_settle,
-                                      params.lidar_timeout_s)
+            revs = params.revolutions_per_pose if schedule is None else schedule.revolutions(k)
+            rec = _record_revolutions(robot, lidar, stop, revs, t_settle, params.lidar_timeout_s)
             tcp.append(_held_pose(robot, rec["t"][0], rec["t"][-1], params, k))
             n = len(rec["t"])
             idx.append(np.full(n, k, np.int32))
             ang.append(rec["angle_deg"])
             rng.append(rec["range_m"])
             qual.append(rec["quality"])
-            if session is not None:
-                session.save_calibration_capture(arrays())
+            if save is not None:
+                save(arrays())
+            if schedule is not None:
+                schedule.observe(k, tcp[-1], rec["angle_deg"], rec["range_m"], revs)
+                if k + 1 < K and schedule.enough():
+                    notify(progress, f"sigma target met after {k + 1} of {K} planned poses", 1.0)
+                    break
         notify(progress, "calibration capture complete", 1.0)
         return arrays()
     except PlanRefused as exc:

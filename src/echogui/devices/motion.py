@@ -298,7 +298,8 @@ def plan_calibration_tour(envelope: SafetyEnvelope, T_from, q_from, poses,
             if stop_at_detour and len(ms) > 1:
                 return None
             plans.append(ms)
-            T, q = np.asarray(ms[-1].T_to, float), np.asarray(ms[-1].q_to, float)
+            if ms:  # an empty plan: already there (a tour may start where the robot stands)
+                T, q = np.asarray(ms[-1].T_to, float), np.asarray(ms[-1].q_to, float)
         return plans
 
     def duration(plans):

@@ -1,8 +1,10 @@
 """Calibrate: plan the poses over the board, order the tour, check their diversity, capture at
-each (every move gated), and solve for T_C_L."""
+each (every move gated), and solve for T_C_L; or check a stored calibration quickly
+(`check_stored`) and reuse it when it passes."""
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -10,6 +12,8 @@ import numpy as np
 from echogui.core import geometry, planning
 from echogui.core.calibration import (CalibrationParams, CalibrationResult, DiversityReport, calibrate as solve,
                                       check_pose_diversity)
+from echogui.core.calibration_check import CalibrationCheck, CheckParams, check_calibration, check_poses
+from echogui.core.calibration_schedule import CalibrationSchedule, ScheduleParams
 from echogui.core.session import Session
 from echogui.devices.acquisition import AcquisitionParams
 from echogui.devices.capture import calibrate_capture
@@ -24,6 +28,16 @@ class CalibrationRun:
     capture: dict  # the contract calibration capture (saved to the session pose by pose)
     diversity: DiversityReport  # of the planned pose set
     board_points_B: np.ndarray  # the LiDAR lines on the board, mapped with the result
+    poses_planned: int = 0
+    poses_recorded: int = 0
+    predicted: dict | None = None  # the schedule's predicted sigma when it stopped (fast plan)
+
+
+@dataclass
+class CheckRun:
+    check: CalibrationCheck
+    capture: dict
+    board_points_B: np.ndarray  # the check's lines mapped with the stored T_C_L
 
 
 def plan_poses(board_T_B: np.ndarray, T_B_C_now: np.ndarray | None, n_poses: int = 20) -> np.ndarray:
@@ -34,26 +48,76 @@ def plan_poses(board_T_B: np.ndarray, T_B_C_now: np.ndarray | None, n_poses: int
     return poses[planning.calibration_tour(poses, T_B_C_now)]
 
 
-def calibrate(devices: DeviceSet, session: Session, *, params: AcquisitionParams = AcquisitionParams(),
-              n_poses: int = 20, T_B_C_now: np.ndarray | None = None, retreat: bool = False,
-              surface_points: np.ndarray | None = None, progress: Progress = no_progress,
-              stop: StopToken | None = None) -> CalibrationRun:
-    """The whole calibration. Near the patient it first retreats along the probe axis, if
-    `retreat` (the operator confirmed it; `surface_points` is what the retreat is checked
-    against). The capture is saved to `session` as it happens; the result is not (the operator
-    accepts it first)."""
+def fast_plan(board_T_B: np.ndarray, T_B_C_now: np.ndarray | None,
+              schedule: ScheduleParams = ScheduleParams()) -> planning.CalibrationPlan:
+    """The fast calibration's pose sequence (core.planning.calibration_plan) for the schedule's
+    targets."""
+    return planning.calibration_plan(board_T_B, T_B_C_now, target_sigma_translation_m=schedule.target_sigma_translation_m,
+                                     target_sigma_rotation_deg=schedule.target_sigma_rotation_deg)
+
+
+def _start_pose(devices: DeviceSet, surface_points, params, retreat, T_B_C_now, progress, stop) -> np.ndarray:
     if clear_of_the_body(devices, surface_points, params=params, allow_retreat=retreat, progress=progress,
                          stop=stop) > 0 or T_B_C_now is None:
         T_B_C_now = np.asarray(devices.robot.state().T_B_C, float)  # the tour starts where the robot is
+    return np.asarray(T_B_C_now, float)
+
+
+def calibrate(devices: DeviceSet, session: Session, *, params: AcquisitionParams = AcquisitionParams(),
+              n_poses: int | None = None, T_B_C_now: np.ndarray | None = None, retreat: bool = False,
+              surface_points: np.ndarray | None = None, schedule: ScheduleParams = ScheduleParams(),
+              progress: Progress = no_progress, stop: StopToken | None = None) -> CalibrationRun:
+    """The whole calibration. Near the patient it first retreats along the probe axis, if
+    `retreat` (the operator confirmed it; `surface_points` is what the retreat is checked
+    against). The capture is saved to `session` as it happens; the result is not (the operator
+    accepts it first).
+
+    `n_poses=None` (the default): the fast plan, poses chosen for information per second and
+    the capture ended when the predicted sigma at the measured noise meets `schedule`'s
+    targets, revolutions a pose from the measured line noise. An integer: the fixed D-optimal
+    set of that many poses at `params.revolutions_per_pose` each (the paper's protocol)."""
+    T_B_C_now = _start_pose(devices, surface_points, params, retreat, T_B_C_now, progress, stop)
     progress("planning the poses", 0.0)
     # the simulated world says where it put the board; on hardware the work cell's layout does
-    poses = plan_poses(devices.world.board_T_B, T_B_C_now, n_poses)
+    board = devices.world.board_T_B
+    sched = None
+    if n_poses is None:
+        plan = fast_plan(board, T_B_C_now, schedule)
+        poses = plan.poses
+        sched = CalibrationSchedule(plan, np.asarray(board, float), schedule)
+    else:
+        poses = plan_poses(board, T_B_C_now, n_poses)
     diversity = check_pose_diversity(poses)
     capture = calibrate_capture(devices.robot, devices.lidar, devices.envelope, poses, session, progress, stop,
-                                params=params)
+                                params=params, schedule=sched)
     progress("solving", 1.0)
     result = solve(capture, CalibrationParams())
-    return CalibrationRun(result, capture, diversity, board_points_B(capture, result.T_C_L))
+    return CalibrationRun(result, capture, diversity, board_points_B(capture, result.T_C_L), len(poses),
+                          len(capture["tcp_poses"]), None if sched is None else sched.predicted())
+
+
+def check_stored(devices: DeviceSet, session: Session | None, stored: CalibrationResult, *,
+                 params: AcquisitionParams = AcquisitionParams(), check: CheckParams = CheckParams(),
+                 T_B_C_now: np.ndarray | None = None, retreat: bool = False,
+                 surface_points: np.ndarray | None = None, progress: Progress = no_progress,
+                 stop: StopToken | None = None) -> CheckRun:
+    """The quick check of a stored calibration (core.calibration_check): `check.n_poses`
+    poses over the board at `check.revolutions` each, every move gated, the capture and the
+    verdict saved to `session`. The caller reuses `stored` when `run.check.passed`, and
+    calibrates in full when not."""
+    T_B_C_now = _start_pose(devices, surface_points, params, retreat, T_B_C_now, progress, stop)
+    progress("planning the check poses", 0.0)
+    T_C_L = np.asarray(stored.T_C_L, float)
+    poses = check_poses(devices.world.board_T_B, T_C_L, T_B_C_now, check)
+    poses = poses[planning.calibration_tour(poses, T_B_C_now)]
+    p = dataclasses.replace(params, revolutions_per_pose=check.revolutions)
+    capture = calibrate_capture(devices.robot, devices.lidar, devices.envelope, poses, session, progress, stop,
+                                params=p, purpose="check")
+    progress("checking", 1.0)
+    result = check_calibration(capture, stored, check)
+    if session is not None:
+        session.save_calibration_check(result.to_json())
+    return CheckRun(result, capture, board_points_B(capture, T_C_L))
 
 
 def board_points_B(capture: dict, T_C_L: np.ndarray, max_points: int = 6000) -> np.ndarray:

@@ -15,7 +15,11 @@ On start the process prints one JSON line on stdout, e.g.
 and runs until SIGINT/SIGTERM (or, with --exit-on-stdin-eof, until its parent closes
 stdin). Lines on stdin inject faults and answer one line each ("ok", "error ...", or JSON):
 `pstop`, `estop`, `drop [close|silent]`, `clear [full]`, `status` go to the controller;
-`lidar METHOD [ARG...]` calls the emulator's fault-injection method of that name.
+`lidar METHOD [ARG...]` calls the emulator's fault-injection method of that name;
+`mount DX DY DZ RX RY RZ` moves the LiDAR on its holder from the mount as built
+(`mount.TRUE_T_C_L`: millimetres in {C}, degrees about the {L} axes; `mount 0 0 0 0 0 0`
+puts it back), as a knock would, and answers the new true T_C_L as JSON (`mount` alone
+answers the current one).
 A start-up failure (port in use, bad phantom, link path taken) prints one line on stderr
 and exits with status 2.
 """
@@ -192,6 +196,13 @@ class World:
                 if stats is not None:
                     st["lidar"] = dict(vars(stats), scanning=bool(getattr(self.emulator, "scanning", False)))
                 return json.dumps(to_jsonable(st))
+            elif cmd == "mount":
+                if args:
+                    if len(args) != 6:
+                        return "error mount takes DX DY DZ (mm) RX RY RZ (deg)"
+                    v = [float(a) for a in args]
+                    self.config.T_C_L_true = moved_mount(v[:3], v[3:])
+                return json.dumps({"T_C_L_true": np.asarray(self.config.T_C_L_true).tolist()})
             elif cmd == "lidar" and args:
                 fn = getattr(self.emulator, args[0], None)
                 if not callable(fn) or args[0].startswith("_"):
@@ -204,6 +215,17 @@ class World:
         except Exception as exc:  # report, keep serving
             return f"error {exc}"
         return "ok"
+
+
+def moved_mount(shift_mm, rot_deg) -> np.ndarray:
+    """The built mount (mount.TRUE_T_C_L) with the LiDAR turned by `rot_deg` about its own
+    axes and shifted by `shift_mm` in {C}."""
+    from scipy.spatial.transform import Rotation
+
+    T = mount.TRUE_T_C_L.copy()
+    T[:3, :3] = T[:3, :3] @ Rotation.from_rotvec(np.radians(rot_deg)).as_matrix()
+    T[:3, 3] = T[:3, 3] + np.asarray(shift_mm, float) / 1000.0
+    return T
 
 
 def _parse_arg(a: str):
