@@ -50,7 +50,7 @@ def options_from(args):
 
     from echogui.core.calibration import load_calibration
     from echogui.core.estimate import check_axes
-    from echogui.core.planning import DEFAULT_SWEEP_SPEED_M_S
+    from echogui.core.planning import BEDSIDE_SWEEP_SPEED_M_S
     from echogui.devices.acquisition import AcquisitionParams
     from echogui.devices.profile import DeviceProfile
     from echogui.workflow.exam import ExamOptions
@@ -58,7 +58,7 @@ def options_from(args):
     check_axes(args.head_axis, args.anterior_axis)
     _check("--clearance-m", args.clearance_m, 0.03, 0.30)
     _check("--standoff-m", args.standoff_m, 0.0, 0.5)
-    sweep_speed = DEFAULT_SWEEP_SPEED_M_S if args.sweep_speed_m_s is None else args.sweep_speed_m_s
+    sweep_speed = BEDSIDE_SWEEP_SPEED_M_S if args.sweep_speed_m_s is None else args.sweep_speed_m_s
     _check("--sweep-speed-m-s", sweep_speed, 0.005, 0.25)
     _check("--move-speed-m-s", args.move_speed_m_s, 0.005, 0.25)
     _check("--revolutions", args.revolutions, 0, 100)

@@ -4,9 +4,11 @@ fast calibration (`core.planning.calibration_plan` chooses the poses).
 After each pose the capture shows this schedule what it recorded. The board line of that pose
 (core.calibration.lines, the solver's own line fit) gives the noise actually measured (its
 RMS) and the returns on the board; from the poses so far, weighted by those, the predicted
-1-sigma of T_C_L (`core.planning.sigma_from_information`). The capture stops as soon as every
-axis meets its target, and records more revolutions a pose when the line is noisier or
-sparser than the plan assumed (and fewer when it is cleaner)."""
+1-sigma of T_C_L (`core.planning.sigma_from_information`). Once that comes near the targets,
+the calibration itself is solved on the capture so far, and the capture stops as soon as its
+reported sigma (the one CALIBRATION.json will hold) meets the target on every axis. It also
+records more revolutions a pose when the line is noisier or sparser than the plan assumed
+(and fewer when it is cleaner)."""
 
 from __future__ import annotations
 
@@ -16,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from echogui.core import planning
-from echogui.core.calibration import CalibrationParams, check_pose_diversity
+from echogui.core.calibration import CalibrationParams, calibrate, check_pose_diversity
 from echogui.core.calibration.lines import fit_pose_line
 
 
@@ -28,6 +30,9 @@ class ScheduleParams:
     min_revolutions: int = 5
     max_revolutions: int = 30
     range_sigma_m: float = 0.0025  # the noise the plan assumed (CalibrationPlanParams)
+    # solve when the prediction is within this factor of the targets (it runs ~1.5x high:
+    # the solver's range refinement uses the rays' geometry better than the plane model)
+    solve_within: float = 1.8
 
 
 @dataclass
@@ -41,6 +46,7 @@ class CalibrationSchedule:
     noise_m: list = field(default_factory=list)  # measured line RMS a pose
     samples: list = field(default_factory=list)  # board returns a pose
     _revolutions: int | None = None
+    last_solution: object = None  # the solve that ended the capture (the same as the final one)
 
     def revolutions(self, k: int) -> int:
         """Revolutions to record at pose k: the plan's until a line was measured, then scaled
@@ -70,11 +76,26 @@ class CalibrationSchedule:
                 for T, n, s in zip(self.poses, self.samples, self.noise_m))
         return planning.sigma_from_information(H)
 
-    def enough(self) -> bool:
+    def enough(self, capture: dict | None = None) -> bool:
+        """Whether the capture so far meets the targets: the prediction near them, the pose set
+        not degenerate, and (given the capture) the solver's own sigma under them."""
         p = self.params
         if len(self.poses) < p.min_poses:
             return False
         pred = self.predicted()
-        if pred is None or not planning.meets_targets(pred, p.target_sigma_translation_m, p.target_sigma_rotation_deg):
+        f = p.solve_within
+        if pred is None or not planning.meets_targets(pred, f * p.target_sigma_translation_m,
+                                                      f * p.target_sigma_rotation_deg):
             return False
-        return check_pose_diversity(np.asarray(self.poses), self.calibration).ok
+        if not check_pose_diversity(np.asarray(self.poses), self.calibration).ok:
+            return False
+        if capture is None:
+            return planning.meets_targets(pred, p.target_sigma_translation_m, p.target_sigma_rotation_deg)
+        try:
+            result = calibrate(capture, self.calibration)
+        except Exception:  # degenerate or no lines yet: record on
+            return False
+        self.last_solution = result
+        return planning.meets_targets({"sigma_translation_m": result.sigma_translation_m,
+                                       "sigma_rotation_deg": result.sigma_rotation_deg},
+                                      p.target_sigma_translation_m, p.target_sigma_rotation_deg)

@@ -70,6 +70,24 @@ NOMINAL_T_F_C = kin.tcp_transform(kin.DEFAULT_TCP_OFFSET_M)
 # 2 mm lines, 44 s of sweeping for the two sweeps instead of 18 s).
 DEFAULT_SWEEP_SPEED_M_S = 0.05
 
+# The bedside sweep speed: as fast as the line spacing the estimate needs allows. The C1 draws
+# SCAN_HZ lines a second, so a speed v spaces them v / SCAN_HZ apart. Measured
+# (11 shipped phantoms, one placement each, method 'ours', simulated sweeps): the probe-point
+# error at 5 / 8 / 10 mm lines (50 / 80 / 100 mm/s) is median 5.0 / 3.6 / 5.1 mm, max 12.0 /
+# 53.2 (one fit not converged) / 13.2 mm: 10 mm lines, twice the registration's 5 mm voxel,
+# cost nothing measurable, and halve the 18 s of sweeping. DEFAULT_SWEEP_SPEED_M_S above stays
+# the speed the accuracy benchmarks measure the estimate at.
+SCAN_HZ = 10.0
+BEDSIDE_LINE_SPACING_M = 0.010
+
+
+def sweep_speed_for(line_spacing_m: float = BEDSIDE_LINE_SPACING_M, scan_hz: float = SCAN_HZ) -> float:
+    """The sweep speed that spaces the LiDAR's scan lines `line_spacing_m` apart."""
+    return float(line_spacing_m) * float(scan_hz)
+
+
+BEDSIDE_SWEEP_SPEED_M_S = sweep_speed_for()
+
 
 # ---------------------------------------------------------------------------------------
 # work-cell layout
@@ -388,10 +406,27 @@ def _reachable(T_B_C, T_F_C, min_wrist_deg: float = 20.0, min_elbow_deg: float =
                 and np.hypot(*kin.wrist_centre(T_B_F)[:2]) > min_radius_m)
 
 
+_CANDIDATES: dict = {}
+
+
 def _calibration_candidates(board_T_B, standoff_m, seed, T_C_L, board_size_m, sector_deg, T_F_C,
                             p: CalibrationPlanParams) -> list:
     """Random TCP poses over the board that see it with the whole sector and that the arm
-    reaches (`calibration_poses`' candidates; same seed, same candidates)."""
+    reaches (`calibration_poses`' candidates; same seed, same candidates). Memoised: a second
+    calibration or check in the same process plans in a fraction of the time."""
+    key = (np.asarray(board_T_B, float).tobytes(), standoff_m, seed, np.asarray(T_C_L, float).tobytes(),
+           tuple(board_size_m), tuple(sector_deg), np.asarray(T_F_C, float).tobytes(), p)
+    hit = _CANDIDATES.get(key)
+    if hit is None:
+        hit = _CANDIDATES[key] = _draw_candidates(board_T_B, standoff_m, seed, T_C_L, board_size_m, sector_deg,
+                                                  T_F_C, p)
+        while len(_CANDIDATES) > 8:
+            _CANDIDATES.pop(next(iter(_CANDIDATES)))
+    return [T.copy() for T in hit]
+
+
+def _draw_candidates(board_T_B, standoff_m, seed, T_C_L, board_size_m, sector_deg, T_F_C,
+                     p: CalibrationPlanParams) -> list:
     lo, hi = standoff_m if standoff_m is not None else p.standoff_m
     rng = np.random.default_rng(seed)
     board_T_B = np.asarray(board_T_B, dtype=float)
@@ -572,6 +607,11 @@ class TransferModel:
     rot_acc_rad_s2: float = 2.0
     overhead_s: float = 0.25
     revolution_s: float = 0.1  # the C1 at 10 Hz
+    # the joints (when the arm's start joints are known): the leading joint's travel to the
+    # nearest IK solution, at AcquisitionParams' joint move speed; a hop whose wrist must
+    # re-wind costs what that joint move costs, however short it is in Cartesian space
+    joint_speed_rad_s: float = 1.0
+    joint_acc_rad_s2: float = 1.2
 
     def hop_s(self, T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
         """Seconds from T_a (4,4) to each of T_b (n,4,4)."""
@@ -636,6 +676,35 @@ def sigma_from_information(H: np.ndarray) -> dict | None:
     return {"sigma_rotation_deg": np.degrees(sig[0:3]), "sigma_translation_m": sig[3:6]}
 
 
+def _ik_table(poses: np.ndarray, T_F_C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every IK solution of every pose, stacked: (solutions (m,6), the pose each belongs to)."""
+    sols, owner = [], []
+    for i, T in enumerate(poses):
+        for q in kin.ik_solutions(T, T_F_C):
+            if np.all(np.isfinite(q)):
+                sols.append(q)
+                owner.append(i)
+    return np.array(sols).reshape(-1, 6), np.array(owner, int)
+
+
+def _nearest_ik(table, q: np.ndarray, n: int) -> tuple[list, np.ndarray]:
+    """For each of the n poses, its IK solution nearest q (max joint distance after 2 pi
+    unwrapping, within the joint limits) and that distance (inf: none); kin.ik_closest for all
+    poses at once."""
+    sols, owner = table
+    U = sols + 2 * np.pi * np.round((q - sols) / (2 * np.pi))
+    lim = kin.JOINT_LIMITS_RAD
+    ok = np.all((U >= lim[:, 0] - 1e-9) & (U <= lim[:, 1] + 1e-9), axis=1)
+    d = np.where(ok, np.max(np.abs(U - q), axis=1), np.inf)
+    best = np.full(n, np.inf)
+    np.minimum.at(best, owner, d)
+    out: list = [None] * n
+    for j in np.flatnonzero(np.isfinite(d) & (d == best[owner])):
+        if out[owner[j]] is None:
+            out[owner[j]] = U[j]
+    return out, best
+
+
 def _worst_ratio(H: np.ndarray, target: np.ndarray) -> np.ndarray:
     """max over the six extrinsic axes of (sigma / target)^2 for a stack of information
     matrices (..., 9, 9); inf where one is singular."""
@@ -656,7 +725,7 @@ def calibration_plan(board_T_B: np.ndarray = DEFAULT_LAYOUT.board_T_B, T_start: 
                      samples_per_revolution: int = 120,
                      target_sigma_translation_m: float = TARGET_SIGMA_TRANSLATION_M,
                      target_sigma_rotation_deg: float = TARGET_SIGMA_ROTATION_DEG,
-                     time_weight: float = 0.5) -> CalibrationPlan:
+                     time_weight: float = 0.5, q_start: np.ndarray | None = None) -> CalibrationPlan:
     """Up to `n_max` calibration poses in the order they are visited, from `T_start` (where
     the robot is), each the candidate (`calibration_poses`' generator, tilted up to
     `params.tilt_deg`) that buys the most information per second of robot time: the transfer
@@ -665,7 +734,8 @@ def calibration_plan(board_T_B: np.ndarray = DEFAULT_LAYOUT.board_T_B, T_start: 
     is the drop of the worst axis' (sigma / target)^2, the quantity the capture stops on
     (core.calibration_schedule), so the plan aims at the weakest direction instead of
     sharpening the strong ones. The tail of the plan is a reserve the capture only visits
-    when the measured noise is worse than the nominal.
+    when the measured noise is worse than the nominal. With `q_start` (the arm's joints at
+    T_start) each hop also costs the joint travel to the candidate's nearest IK solution.
 
     `time_weight` is the exponent on the seconds (1: information per second; 0: ignore the
     robot's time). 0.5 measured best: at 1 the plan hops to near poses that add little and
@@ -689,6 +759,8 @@ def calibration_plan(board_T_B: np.ndarray = DEFAULT_LAYOUT.board_T_B, T_start: 
     H0 = H.copy()
     free = np.ones(len(cands), bool)
     prev = None if T_start is None else np.asarray(T_start, float)
+    q = None if q_start is None else np.asarray(q_start, float)
+    ik = None if q is None else _ik_table(cands, T_F_C)
     chosen, seconds, predicted = [], [], []
     for _ in range(n_max):
         stack = H[None] + infos
@@ -698,6 +770,11 @@ def calibration_plan(board_T_B: np.ndarray = DEFAULT_LAYOUT.board_T_B, T_start: 
         else:
             gain = np.linalg.slogdet(stack * S[None])[1] - np.linalg.slogdet(H * S)[1]
         move = np.zeros(len(cands)) if prev is None else transfer.hop_s(prev, cands)
+        q_next = None
+        if q is not None:
+            q_next, dq = _nearest_ik(ik, q, len(cands))
+            move = np.maximum(move, _trapezoid_s(np.where(np.isfinite(dq), dq, 1e3), transfer.joint_speed_rad_s,
+                                                 transfer.joint_acc_rad_s2))
         score = np.where(free, gain / (move + record_s) ** time_weight, -np.inf)
         best = int(np.argmax(score))
         chosen.append(best)
@@ -705,5 +782,7 @@ def calibration_plan(board_T_B: np.ndarray = DEFAULT_LAYOUT.board_T_B, T_start: 
         free[best] = False
         H = H + infos[best]
         prev = cands[best]
+        if q_next is not None and q_next[best] is not None:
+            q = q_next[best]
         predicted.append(sigma_from_information(H - H0))
     return CalibrationPlan(cands[chosen], int(revolutions), predicted, np.asarray(seconds), samples_per_revolution)

@@ -48,27 +48,29 @@ class AcquisitionParams:
     """How the acquisition drives the robot and the LiDAR. These are the app's defaults (the
     settings' 0 means "this value"); the safety gate's limits are the ceiling above them.
 
-    Transfers (between calibration poses, to and between the sweeps) go at 200 mm/s, 1.0 m/s²:
-    80 % of the gate's 250 mm/s TCP ceiling (the ISO 10218-1 reduced speed) and below UR's own
-    moveL defaults (250 mm/s, 1.2 m/s²), so the ceiling stays a margin, not the operating
-    point. Joint moves (only where no straight line passes: a branch change, across the base)
-    go at 1.0 rad/s, 1.2 rad/s², slowed further so that the probe tip never moves faster than
-    the gate's TCP ceiling along the way (the gate bounds a joint move's joint speeds, not its
-    TCP speed). The sweeps themselves keep the planner's speed (core.planning) with a gentle
+    Transfers (between calibration poses, to and between the sweeps) go at the gate's ceiling,
+    250 mm/s and 1.2 m/s² (devices.safety.SafetyConfig: the ISO 10218-1 reduced speed, and UR's
+    own moveL defaults): every transfer runs clear of the patient (the gate refuses any that
+    comes near the body), the gate re-checks each motion's speed and acceleration, and the
+    time is the examination's (issue 14: 6.5 s of transfers at 200 mm/s). Joint moves (only
+    where no straight line passes: a branch change, across the base) go at the gate's
+    1.05 rad/s, 1.4 rad/s², slowed further so that the probe tip never moves faster than the
+    gate's TCP ceiling along the way (the gate bounds a joint move's joint speeds, not its TCP
+    speed). The sweeps themselves keep the planner's speed (core.planning) with a gentle
     0.25 m/s² ramp; the final approach to the pre-contact pose uses the operator's approach
     speed (50 mm/s).
     """
 
     # transfers between poses / to a sweep start; the gate's TCP limits bound these
-    move_speed_m_s: float = 0.20
-    move_acc_m_s2: float = 1.0
+    move_speed_m_s: float = 0.25
+    move_acc_m_s2: float = 1.2
     # slower retries halve the speed down to this before waypoints are tried
     min_move_speed_m_s: float = 0.012
     # lifted waypoint between two calibration poses, above the higher of them
     lift_m: float = 0.10
     # joint move at the safe height when no straight line there passes (e.g. across the base)
-    joint_speed_rad_s: float = 1.0
-    joint_acc_rad_s2: float = 1.2
+    joint_speed_rad_s: float = 1.05
+    joint_acc_rad_s2: float = 1.4
     # a joint move's peak TCP speed; None: the gate's TCP speed limit (max_tcp_speed_m_s)
     joint_move_tcp_speed_m_s: float | None = None
     # the sweep's ramp: 50 mm/s in 0.2 s (samples during the ramps count like the rest)

@@ -187,7 +187,7 @@ def calibrate_capture(robot: Robot, lidar: Lidar, envelope: SafetyEnvelope, pose
                 save(arrays())
             if schedule is not None:
                 schedule.observe(k, tcp[-1], rec["angle_deg"], rec["range_m"], revs)
-                if k + 1 < K and schedule.enough():
+                if k + 1 < K and schedule.enough(arrays()):
                     notify(progress, f"sigma target met after {k + 1} of {K} planned poses", 1.0)
                     break
         notify(progress, "calibration capture complete", 1.0)

@@ -49,6 +49,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
     logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from echogui.workflow.estimator_service import EstimatorService
+
+    # first: the estimator loads its atlases while Qt, the window and the devices come up
+    estimator = None if args.session else EstimatorService().start()
     from PySide6.QtWidgets import QApplication
 
     from echogui.gui.main_window import MainWindow
@@ -63,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         if val:
             setattr(settings, key, val)
     save_settings(settings)
-    window = MainWindow(settings)
+    window = MainWindow(settings, estimator=estimator)
     install_excepthook(window)
     window.show()
     if args.session:

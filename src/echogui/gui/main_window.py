@@ -52,12 +52,15 @@ STOP_STYLE = ("QPushButton { background: #e03131; color: white; font-size: 22px;
 class MainWindow(QMainWindow):
     stop_requested = Signal()
 
-    def __init__(self, settings: AppSettings | None = None, with_viewport: bool = True):
+    def __init__(self, settings: AppSettings | None = None, with_viewport: bool = True, estimator=None):
         super().__init__()
         self.setObjectName("echogui-main")
         self.setWindowTitle("echogui — initial probe pose")
         self.settings = settings if settings is not None else load_settings()
         self.controller = SessionController(self.settings, self)
+        # the warm estimator process the app started at launch (workflow.estimator_service);
+        # None: each Estimate runs in a fresh child process
+        self.controller.estimator = estimator
         self.viewport = None
         if with_viewport:
             from echogui.gui.viewport import Viewport
@@ -426,6 +429,8 @@ class MainWindow(QMainWindow):
             p.shutdown()
         self._export_runner.wait()
         self.controller.shutdown()
+        if self.controller.estimator is not None:
+            self.controller.estimator.close()
         self.status_area.tcp_text.stop()
         if self.viewport is not None:
             self.viewport.close_viewport()

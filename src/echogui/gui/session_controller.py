@@ -46,6 +46,7 @@ class SessionController(QObject, Examination):
         self.devices: DeviceSet | None = None
         self.monitor: DeviceMonitor | None = None
         self.last_tcp: np.ndarray | None = None
+        self.estimator = None  # the warm estimator (workflow.estimator_service), set by the window
         # Set by STOP; acquisition and motion tasks poll it. A fresh one per task.
         self.stop_event = threading.Event()
         self._active_faults: set[str] = set()

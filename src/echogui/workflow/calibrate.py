@@ -48,12 +48,16 @@ def plan_poses(board_T_B: np.ndarray, T_B_C_now: np.ndarray | None, n_poses: int
     return poses[planning.calibration_tour(poses, T_B_C_now)]
 
 
-def fast_plan(board_T_B: np.ndarray, T_B_C_now: np.ndarray | None,
-              schedule: ScheduleParams = ScheduleParams()) -> planning.CalibrationPlan:
+def fast_plan(board_T_B: np.ndarray, T_B_C_now: np.ndarray | None, schedule: ScheduleParams = ScheduleParams(),
+              q_now: np.ndarray | None = None, params: AcquisitionParams = AcquisitionParams()) -> planning.CalibrationPlan:
     """The fast calibration's pose sequence (core.planning.calibration_plan) for the schedule's
-    targets."""
+    targets, from where the robot stands (its pose and joints), at the transfer speeds."""
+    transfer = planning.TransferModel(speed_m_s=params.move_speed_m_s, acc_m_s2=params.move_acc_m_s2,
+                                      joint_speed_rad_s=params.joint_speed_rad_s,
+                                      joint_acc_rad_s2=params.joint_acc_rad_s2)
     return planning.calibration_plan(board_T_B, T_B_C_now, target_sigma_translation_m=schedule.target_sigma_translation_m,
-                                     target_sigma_rotation_deg=schedule.target_sigma_rotation_deg)
+                                     target_sigma_rotation_deg=schedule.target_sigma_rotation_deg, q_start=q_now,
+                                     transfer=transfer)
 
 
 def _start_pose(devices: DeviceSet, surface_points, params, retreat, T_B_C_now, progress, stop) -> np.ndarray:
@@ -82,7 +86,9 @@ def calibrate(devices: DeviceSet, session: Session, *, params: AcquisitionParams
     board = devices.world.board_T_B
     sched = None
     if n_poses is None:
-        plan = fast_plan(board, T_B_C_now, schedule)
+        st = devices.robot.state()
+        q_now = np.asarray(st.q, float) if np.allclose(st.T_B_C, T_B_C_now, atol=1e-3) else None
+        plan = fast_plan(board, T_B_C_now, schedule, q_now, params)
         poses = plan.poses
         sched = CalibrationSchedule(plan, np.asarray(board, float), schedule)
     else:
@@ -91,7 +97,10 @@ def calibrate(devices: DeviceSet, session: Session, *, params: AcquisitionParams
     capture = calibrate_capture(devices.robot, devices.lidar, devices.envelope, poses, session, progress, stop,
                                 params=params, schedule=sched)
     progress("solving", 1.0)
-    result = solve(capture, CalibrationParams())
+    done = None if sched is None else sched.last_solution
+    # the schedule solved this very capture when it stopped it: the same input, the same result
+    result = done if done is not None and done.n_poses_used and len(done.per_pose_rms_m) == len(capture["tcp_poses"]) \
+        else solve(capture, CalibrationParams())
     return CalibrationRun(result, capture, diversity, board_points_B(capture, result.T_C_L), len(poses),
                           len(capture["tcp_poses"]), None if sched is None else sched.predicted())
 

@@ -11,19 +11,18 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from functools import partial
 from pathlib import Path
 
 from echogui.core.calibration import CalibrationResult
-from echogui.core.planning import DEFAULT_SWEEP_SPEED_M_S
+from echogui.core.planning import BEDSIDE_SWEEP_SPEED_M_S
 from echogui.core.session import Session
 from echogui.devices.acquisition import AcquisitionParams
 from echogui.devices.profile import DeviceProfile
 from echogui.workflow.calibrate import calibrate
-from echogui.workflow.child_process import run_in_child
 from echogui.workflow.connect import DeviceSet, connect
 from echogui.workflow.control import Progress, StopToken, no_progress, raise_if_stopped
-from echogui.workflow.estimate import estimate_params, run_estimate
+from echogui.workflow.estimate import estimate_params
+from echogui.workflow.estimator_service import EstimatorService
 from echogui.workflow.examination import Examination
 from echogui.workflow.move import move_to_pose, precontact_pose
 from echogui.workflow.sweeps import plan_sweeps, run_sweeps
@@ -44,9 +43,9 @@ class ExamOptions:
     profile: DeviceProfile = field(default_factory=DeviceProfile)
     acquisition: AcquisitionParams = field(default_factory=AcquisitionParams)
     calibration: CalibrationResult | None = None  # reuse this one instead of calibrating
-    n_poses: int = 20
+    n_poses: int | None = None  # None: the fast calibration; N: the fixed D-optimal set of N
     clearance_m: float = 0.10  # d_safe between the LiDAR sweep and the body
-    sweep_speed_m_s: float = DEFAULT_SWEEP_SPEED_M_S
+    sweep_speed_m_s: float = BEDSIDE_SWEEP_SPEED_M_S
     template: str = "auto"
     head_axis: str = "+y"
     anterior_axis: str = "+z"
@@ -79,18 +78,21 @@ def run_exam(session: Session, options: ExamOptions = ExamOptions(), *, progress
     exam = Examination()
     exam.start_session(session)
     timings: dict[str, float] = {}
+    # the estimator warms up (atlases, shape model) while the robot calibrates and sweeps
+    estimator = EstimatorService().start()
     try:
         devices = _timed(timings, "connect", lambda: connect(options.profile, progress=progress, stop=stop,
                                                              robot_stale_after_s=options.robot_stale_after_s))
         try:
             _timed(timings, "calibrate", lambda: _calibrate(exam, devices, options, progress, stop))
             _timed(timings, "sweeps", lambda: _sweep(exam, devices, options, progress, stop))
-            _timed(timings, "estimate", lambda: _estimate(exam, options, progress, stop))
+            _timed(timings, "estimate", lambda: _estimate(exam, estimator, options, progress, stop))
             if exam.pose["converged"] and options.move:
                 _timed(timings, "move", lambda: _move(exam, devices, options, progress, stop))
         finally:
             devices.close()
     finally:
+        estimator.close()
         exam.detach_log()
     return ExamReport(session.path, float(exam.calibration.overall_rms_m), len(exam.raw_cloud.points),
                       bool(exam.pose["converged"]), exam.moved_to_precontact, exam.pose, timings)
@@ -134,11 +136,11 @@ def _sweep(exam: Examination, devices: DeviceSet, options: ExamOptions, progress
         raise ExamFailed("sweeps", f"stopped early ({run.message}); the partial capture is kept in the session")
 
 
-def _estimate(exam: Examination, options: ExamOptions, progress: Progress, stop: StopToken | None) -> None:
+def _estimate(exam: Examination, estimator: EstimatorService, options: ExamOptions, progress: Progress,
+              stop: StopToken | None) -> None:
     choices = options.estimate_choices()
-    params = estimate_params(**choices)
-    step = partial(run_estimate, exam.raw_points, params)
-    exam.set_estimate(run_in_child(step, progress=progress, stop=stop), params=choices)
+    estimate_params(**choices)  # bad choices fail here, as InputError, before anything is sent
+    exam.set_estimate(estimator.estimate(exam.raw_points, choices, progress=progress, stop=stop), params=choices)
 
 
 def _move(exam: Examination, devices: DeviceSet, options: ExamOptions, progress: Progress,

@@ -8,7 +8,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from echogui.core.planning import DEFAULT_SWEEP_SPEED_M_S
+from echogui.core.planning import BEDSIDE_SWEEP_SPEED_M_S
 from echogui.devices.acquisition import AcquisitionParams
 from echogui.devices.profile import DeviceProfile
 from echogui.workflow.exam import ExamOptions
@@ -24,8 +24,8 @@ class AppSettings:
     phantom: str = ""  # simulated world: empty = the world's default subject
     # the defaults are the workflow's (workflow.exam.ExamOptions), shown in mm
     clearance_mm: float = 1000.0 * ExamOptions.clearance_m  # d_safe between the LiDAR sweep and the body
-    # the planner's sweep speed (core.planning.DEFAULT_SWEEP_SPEED_M_S, which says why 50 mm/s)
-    sweep_speed_mm_s: float = 1000.0 * DEFAULT_SWEEP_SPEED_M_S
+    # the bedside sweep speed (core.planning.BEDSIDE_SWEEP_SPEED_M_S: 10 mm scan lines, and why)
+    sweep_speed_mm_s: float = 1000.0 * BEDSIDE_SWEEP_SPEED_M_S
     move_speed_mm_s: float = 1000.0 * ExamOptions.move_speed_m_s
     standoff_mm: float = 1000.0 * ExamOptions.standoff_m  # pre-contact stand-off along the normal
     # robot transfers between calibration poses / to a sweep start, and LiDAR revolutions a

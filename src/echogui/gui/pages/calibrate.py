@@ -1,4 +1,5 @@
-"""Calibrate: guided board placement, 20 poses, the report (paper Fig. 4), accept / reuse."""
+"""Calibrate: guided board placement, the fast pose sequence, the report (paper Fig. 4), accept;
+or the quick check of the last calibration, reused when it passes."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from PySide6.QtWidgets import QCheckBox, QHBoxLayout, QProgressBar, QPushButton
 from echogui.core.calibration import CalibrationResult, DiversityReport, load_calibration
 from echogui.core.planning import DEFAULT_LAYOUT
 from echogui.gui.workers import Step
-from echogui.workflow.calibrate import CalibrationRun, board_points_B, calibrate
+from echogui.workflow.calibrate import CalibrationRun, CheckRun, board_points_B, calibrate, check_stored
 from echogui.workflow.report import calibration_age_text
 from echogui.gui.pages.base import Page, wrapped_label
 from echogui.gui.plots import CalibrationPlots
@@ -19,21 +20,25 @@ from echogui.gui.plots import CalibrationPlots
 class CalibratePage(Page):
     step = "calibrate"
     title = "Calibrate"
-    help_text = ("1. Lay the calibration board flat on the bed, below the robot and within reach. "
-                 "2. Jog the robot so the LiDAR is about 35 cm above the middle of the board. "
-                 "3. Run: the robot visits 20 diverse poses over the board (each checked by the safety "
-                 "envelope). Then read the report and accept it — or reuse the last valid calibration.")
+    help_text = ("1. The calibration board lies on its side table. "
+                 "2. Check the last calibration: the robot visits 4 poses over the board (about 5 s); "
+                 "when the lines still lie where it says, it is reused. "
+                 "3. Otherwise run a calibration: the robot visits the poses that tell the most per second "
+                 "(each checked by the safety envelope) and stops when the uncertainty meets its target. "
+                 "Read the report and accept it.")
 
     def __init__(self, controller, viewport=None, parent=None):
         super().__init__(controller, viewport, parent)
         self.board_placed = QCheckBox("The board is on the bed and the LiDAR is above its middle")
         self.layout_.addWidget(self.board_placed)
         row = QHBoxLayout()
-        self.run_button = QPushButton("Run calibration (20 poses)")
+        self.check_button = QPushButton("Check && reuse last calibration")
+        self.run_button = QPushButton("Run calibration")
         self.cancel_button = QPushButton("Cancel")
         self.accept_button = QPushButton("Accept && save")
-        self.reuse_button = QPushButton("Use last calibration")
-        for b in (self.run_button, self.cancel_button, self.accept_button, self.reuse_button):
+        self.reuse_button = QPushButton("Use last unchecked")
+        self.reuse_button.setToolTip("Reuse the last calibration without checking it (e.g. offline)")
+        for b in (self.check_button, self.run_button, self.cancel_button, self.accept_button, self.reuse_button):
             row.addWidget(b)
         row.addStretch(1)
         self.layout_.addLayout(row)
@@ -57,6 +62,10 @@ class CalibratePage(Page):
         self._runner = self.runner("calibrate",
                                    progress=self._on_progress, finished=self._on_finished, failed=self._on_failed,
                                    cancelled=self._on_cancelled)
+        self._check_runner = self.runner("check", progress=self._on_progress, finished=self._on_checked,
+                                         failed=self._on_check_failed, cancelled=self._on_cancelled)
+        self.last_check = None  # the quick check's verdict (core.calibration_check.CalibrationCheck)
+        self.check_button.clicked.connect(self.start_check)
         self.run_button.clicked.connect(self.start)
         self.cancel_button.clicked.connect(self.cancel)
         self.accept_button.clicked.connect(self.accept)
@@ -77,8 +86,10 @@ class CalibratePage(Page):
         last = c.settings.last_calibration
         ok_last = bool(last) and Path(last).is_file()
         self.reuse_button.setEnabled(ok_last and not busy)
+        self.check_button.setEnabled(ok_last and c.connected and self.board_placed.isChecked() and not busy)
         if ok_last:
-            self.last_label.setText(f"Last valid calibration: {last} ({calibration_age_text(last)})")
+            self.last_label.setText(f"Last valid calibration: {last} ({calibration_age_text(last)}, "
+                                    f"{_stored_rms_text(last)})")
         else:
             self.last_label.setText("No previous calibration to reuse.")
         if c.calibration is not None and self.pending is None:
@@ -157,6 +168,7 @@ class CalibratePage(Page):
     def cancel(self) -> None:
         self.controller.stop_event.set()
         self._runner.cancel()
+        self._check_runner.cancel()
 
     @Slot(str, float)
     def _on_progress(self, stage: str, fraction: float) -> None:
@@ -168,7 +180,10 @@ class CalibratePage(Page):
         self.pending = run.result
         self.pending_board_points = run.board_points_B
         self.controller.set_calibration_capture(run.capture)
-        self.progress_label.setText("Calibration computed: check the report, then accept.")
+        self.progress_label.setText(f"Calibration computed from {run.poses_recorded} poses"
+                                    + (f" (σ target met; {run.poses_planned} planned)"
+                                       if run.poses_recorded < run.poses_planned else "")
+                                    + ": check the report, then accept.")
         self.show_report(run.result, run.diversity)
         if self.viewport is not None and run.board_points_B is not None:
             self.viewport.set_points("calibration_lines", run.board_points_B, point_size=2)
@@ -196,6 +211,64 @@ class CalibratePage(Page):
         self._refresh()
 
     @Slot()
+    def start_check(self) -> None:
+        c = self.controller
+        if not c.connected or self.busy or self.retreat_box is not None:
+            return
+        try:
+            self._stored = load_calibration(c.settings.last_calibration)
+        except Exception as exc:
+            c.error.emit("Cannot check the last calibration", str(exc))
+            return
+        self.start_clear_of_the_body("the calibration check", self._start_check)
+
+    def _start_check(self, retreat: bool) -> None:
+        c = self.controller
+        if not c.connected or self.busy:
+            return
+        try:
+            session = c.ensure_session()
+        except Exception as exc:
+            c.error.emit("Cannot start the calibration check", str(exc))
+            return
+        c.set_failed("calibrate", None)
+        self.pending = None
+        self.progress.setValue(0)
+        self.progress.show()
+        self._check_runner.start(Step(check_stored, c.devices, session, self._stored,
+                                      params=c.settings.acquisition_params(),
+                                      T_B_C_now=None if retreat else c.last_tcp, retreat=retreat,
+                                      surface_points=c.surface_points(), stop=c.new_stop_event()))
+        self._refresh()
+
+    @Slot(object)
+    def _on_checked(self, run: CheckRun) -> None:
+        self.progress.hide()
+        self.last_check = run.check
+        stored, path = self._stored, self.controller.settings.last_calibration
+        age = calibration_age_text(path)
+        if run.check.passed:
+            self.controller.set_calibration(stored, f"reused {path} ({age}), checked", save=False)
+            if self.controller.session is not None and not self.controller.offline:
+                self.controller.save("calibration", lambda s: s.save_calibration(stored))
+            self.progress_label.setText(
+                f"<b>Quick check passed</b>: the last calibration ({age}, residual "
+                f"{1000 * stored.overall_rms_m:.2f} mm RMS) is reused. {run.check.summary()}")
+            self.controller.message.emit("Calibration checked and reused")
+        else:
+            self.progress_label.setText(f"<b>Quick check failed</b> — run a full calibration. {run.check.summary()}")
+            self.controller.error.emit("The last calibration no longer fits", run.check.reason)
+        if self.viewport is not None:
+            self.viewport.set_points("calibration_lines", run.board_points_B, point_size=2)
+        self._refresh()
+
+    @Slot(str)
+    def _on_check_failed(self, message: str) -> None:
+        self.progress.hide()
+        self.report_failure("Calibration check failed", message, self.progress_label, "Calibration check failed")
+        self._refresh()
+
+    @Slot()
     def reuse_last(self) -> None:
         path = self.controller.settings.last_calibration
         try:
@@ -211,6 +284,13 @@ class CalibratePage(Page):
             self.controller.save("calibration", lambda s: s.save_calibration(result))
         self.controller.message.emit("Reusing the last calibration")
         self._refresh()
+
+
+def _stored_rms_text(path: str) -> str:
+    try:
+        return f"residual {1000 * load_calibration(path).overall_rms_m:.2f} mm RMS"
+    except Exception:  # an unreadable file is reported when it is used
+        return "unreadable"
 
 
 def _findings(degeneracy: dict) -> list[str]:

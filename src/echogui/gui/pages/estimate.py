@@ -21,6 +21,7 @@ from PySide6.QtWidgets import (
 from echogui.gui.pages.base import Page, wrapped_label
 from echogui.gui.workers import Step
 from echogui.workflow.estimate import estimate_params, run_estimate
+from echogui.workflow.estimator_service import estimate_with
 from echogui.workflow.report import method_text, number
 
 AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
@@ -112,8 +113,9 @@ class EstimatePage(Page):
         pts = self.controller.raw_points
         if pts is None or self.busy:
             return
+        choices = self.params_dict()
         try:
-            params = estimate_params(**self.params_dict())
+            params = estimate_params(**choices)
         except Exception as exc:
             self.controller.error.emit("Cannot start the estimate", str(exc))
             return
@@ -121,7 +123,11 @@ class EstimatePage(Page):
         self._clear_stages()
         self.progress.setValue(0)
         self.stage_label.setText("Starting…")
-        self._runner.start(Step(run_estimate, pts, params, in_child=True))
+        service = getattr(self.controller, "estimator", None)
+        if service is not None:  # the warm process: only the computation
+            self._runner.start(Step(estimate_with, service, pts, choices))
+        else:
+            self._runner.start(Step(run_estimate, pts, params, in_child=True))
         self._refresh()
 
     def _clear_stages(self) -> None:
