@@ -2,8 +2,12 @@
 capture + solve, the two sweeps, reconstruction; timings and the errors against the world's
 ground truth.
 
-    .venv/bin/python benchmarks/end_to_end.py [--phantom male_thin] [--seed 1]
+    .venv/bin/python benchmarks/end_to_end.py [--phantom male_thin] [--seed 1] [--plan fast|fixed]
         [--move-speed 0.25] [--sweep-speed 0.05] [--poses 20] [--session-dir DIR]
+
+`--plan fast` (the default, the app's): core.planning.calibration_plan with the schedule that
+stops when the solved sigma meets its target (core.calibration_schedule); `--plan fixed`: the
+`--poses` D-optimal set at `--revolutions` each (the protocol before issue 14).
 
 The world (`python -m echogui.devices.sim`) runs as its own process on a loopback address;
 the app side is `URRobot` (ur_rtde) and `RPLidarC1` (pyserial on the world's pty), every
@@ -26,6 +30,7 @@ from scipy.spatial.transform import Rotation
 
 from echogui.core import planning
 from echogui.core.calibration import CalibrationParams, calibrate
+from echogui.core.calibration_schedule import CalibrationSchedule
 from echogui.core.reconstruction import ReconstructionParams, reconstruct
 from echogui.core.session import Session
 from echogui.devices.acquisition import AcquisitionParams
@@ -69,6 +74,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--phantom", default="male_thin")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--plan", choices=("fast", "fixed"), default="fast")
     ap.add_argument("--poses", type=int, default=20)
     ap.add_argument("--revolutions", type=int, default=AcquisitionParams.revolutions_per_pose,
                     help="LiDAR revolutions recorded per calibration pose")
@@ -97,8 +103,15 @@ def main() -> None:
         session = Session.create(args.session_dir or tempfile.mkdtemp(prefix="echogui-e2e-"), "benchmark")
 
         t = time.perf_counter()
-        poses = planning.calibration_poses(world.board_T_B, n=args.poses, seed=0)
-        capture = calibrate_capture(robot, lidar, envelope, poses, session, None, None, params)
+        schedule = None
+        if args.plan == "fast":
+            st = robot.state()
+            plan = planning.calibration_plan(world.board_T_B, st.T_B_C, q_start=st.q)
+            poses = plan.poses
+            schedule = CalibrationSchedule(plan, np.asarray(world.board_T_B, float))
+        else:
+            poses = planning.calibration_poses(world.board_T_B, n=args.poses, seed=0)
+        capture = calibrate_capture(robot, lidar, envelope, poses, session, None, None, params, schedule=schedule)
         times["calibration capture"] = time.perf_counter() - t
         t = time.perf_counter()
         result = calibrate(capture, CalibrationParams())
@@ -124,7 +137,9 @@ def main() -> None:
         robot.disconnect()
         world.stop()
 
-    print(f"phantom {args.phantom}, seed {args.seed}, {args.poses} poses x {args.revolutions} revolutions, "
+    plan_text = (f"fast plan, {len(capture['tcp_poses'])} poses recorded" if args.plan == "fast"
+                 else f"{args.poses} poses x {args.revolutions} revolutions")
+    print(f"phantom {args.phantom}, seed {args.seed}, {plan_text}, "
           f"transfers {args.move_speed} m/s, sweeps {args.sweep_speed} m/s")
     for k, v in times.items():
         print(f"  {k:24s} {v:7.2f} s")

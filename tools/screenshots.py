@@ -1,12 +1,15 @@
 """Walk every step of the operator app and save PNGs to docs/screenshots/.
 
     python tools/screenshots.py [--out docs/screenshots] [--offline]
+    python tools/screenshots.py --calibration-check [--out docs/screenshots/calibration-check]
 
 Re-runs itself under xvfb-run when there is no X display (the 3D view needs one).
 Live mode (default): the real bedside flow on the simulated world — Connect, 20-pose
 calibration, the two sweeps with live points, estimate, review and the move to the
 pre-contact pose. Offline mode: a session made from the offline simulator's captures, opened
-with File → Open.
+with File → Open. `--calibration-check`: the Calibrate page's fast calibration and its quick
+check of the stored calibration (passed, then failed after the world's `mount` command moved
+the LiDAR by 0.5 deg), and the sweeps planned at the bedside speed, into their own folder.
 Settings go to a temporary folder, never the user's.
 """
 
@@ -288,13 +291,52 @@ def estimate_and_review(sh: Shooter, live: bool) -> None:
         sh.shot("review-at-precontact")
 
 
+def run_calibration_check(sh: Shooter) -> None:
+    """The fast calibration, then the quick check of it: passed, and failed with the LiDAR moved."""
+    w = sh.window
+    c, wz = w.controller, w.wizard
+    w.pages["connect"].connect_button.click()
+    sh.wait(lambda: c.connected or "connect" in c.failures, 90, "connect")
+    if not c.connected:
+        raise RuntimeError(f"connect failed: {c.failures}")
+    wz.next()
+    cal = w.pages["calibrate"]
+    cal.board_placed.setChecked(True)
+    cal.run_button.click()
+    sh.wait(lambda: not cal.busy and (cal.pending is not None or "calibrate" in c.failures), 600, "calibration")
+    if cal.pending is None:
+        raise RuntimeError(f"calibration failed: {c.failures}")
+    sh.shot("calibrate-fast-report")
+    cal.accept_button.click()
+    sh.pump(0.5)
+    for name, mount in (("calibrate-check-passed", None), ("calibrate-check-failed", "0 0 0 0.5 0 0")):
+        if mount:
+            c.devices.world.command(f"mount {mount}")
+        cal.last_check = None
+        cal.check_button.click()
+        sh.wait(lambda: not cal.busy and cal.last_check is not None, 120, "quick check")
+        for box in list(w.error_boxes):
+            box.done(0)
+        sh.shot(name)
+    c.devices.world.command("mount 0 0 0 0 0 0")
+    cal.last_check = None
+    cal.check_button.click()
+    sh.wait(lambda: not cal.busy and cal.last_check is not None, 120, "quick check")
+    wz.next()
+    sw = w.pages["sweeps"]
+    sw.plan_button.click()
+    sh.wait(lambda: sw.plan is not None or not sw.busy, 60, "sweep plan")
+    sh.shot("sweeps-planned-bedside-speed")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--out", default=str(REPO / "docs" / "screenshots"))
+    p.add_argument("--out", default=None, help="default docs/screenshots (docs/screenshots/calibration-check)")
     p.add_argument("--offline", action="store_true", help="no simulated world: open a simulated session")
+    p.add_argument("--calibration-check", action="store_true", help="only the fast calibration and its quick check")
     args = p.parse_args(argv)
     reexec_under_xvfb()
-    out = Path(args.out)
+    out = Path(args.out or (REPO / "docs" / "screenshots" / ("calibration-check" if args.calibration_check else "")))
     out.mkdir(parents=True, exist_ok=True)
     for old in out.glob("*.png"):
         old.unlink()
@@ -316,6 +358,9 @@ def main(argv=None) -> int:
     sh = Shooter(app, window, out)
     sh.pump(0.5)
     try:
+        if args.calibration_check:
+            run_calibration_check(sh)
+            return 0
         if not args.offline:
             run_live(sh, tmp)
         else:

@@ -4,8 +4,9 @@ The Connect step spawns the real world process (a simulated UR5e controller + an
 emulator on a pty) and the app talks to it through the real drivers, in real time. Every
 wait is on a condition with a generous timeout (the CI machine may be busy), never a fixed
 sleep. Marked slow; CI still runs them. The calibration records 5 LiDAR revolutions a pose
-instead of the default 10 to keep the suite within its budget; sweeps run at the default
-50 mm/s. The defaults are what benchmarks/gui_flow.py measures.
+instead of the default 10 for the fixed plan (the fast plan, the default, chooses its own from
+the measured noise); sweeps run at 50 mm/s. The defaults are what benchmarks/gui_flow.py
+measures.
 """
 
 from __future__ import annotations
@@ -93,7 +94,8 @@ def test_bedside_flow_to_the_precontact_pose(window, qtbot):
     assert wz.state("calibrate") == StepState.READY
     assert v.has_layer("tcp")
 
-    # Calibrate: 20 poses with real captures, the solve, the report, accept
+    # Calibrate: the fast plan with real captures (stopped when the sigma meets its target),
+    # the solve, the report, accept
     assert wz.next() and wz.current_step == "calibrate"
     cal = window.pages["calibrate"]
     assert not cal.run_button.isEnabled()  # the board must be confirmed first
@@ -103,10 +105,14 @@ def test_bedside_flow_to_the_precontact_pose(window, qtbot):
     cal._runner.progress.connect(lambda s, f: stages.append(s))
     qtbot.waitUntil(lambda: cal.pending is not None or "calibrate" in c.failures, timeout=LONG)
     assert cal.pending is not None, c.failures
-    assert any(s.startswith("recording pose 20/20") for s in stages), stages[-5:]
-    assert cal.pending.n_poses_used >= 18
+    recorded = len(c.calibration_capture["tcp_poses"])
+    assert 7 <= recorded <= 14
+    assert any(s.startswith(f"recording pose {recorded}/") for s in stages), stages[-5:]
+    assert recorded == 14 or any(s.startswith("sigma target met") for s in stages), stages[-5:]
+    assert cal.pending.n_poses_used >= recorded - 1
     assert cal.pending.overall_rms_m < 0.005
-    assert len(cal.plots.ax_rms.patches) == len(cal.pending.per_pose_rms_m) == 20
+    assert np.all(cal.pending.sigma_translation_m < 0.001)
+    assert len(cal.plots.ax_rms.patches) == len(cal.pending.per_pose_rms_m) == recorded
     assert len(cal.plots.ax_hist.patches) > 10  # the residual histogram
     assert "Overall RMS" in cal.report.text() and "σ translation" in cal.report.text()
     # the solved extrinsics are close to the world's true mount (nominal + a few mm / degrees)

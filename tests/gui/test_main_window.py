@@ -162,26 +162,32 @@ def test_settings_persist_between_instances(qtbot, settings):
 
 
 def test_default_speeds_come_from_one_place(qtbot, settings):
-    """The sweep speed the app plans with is the planner's default; a 0 in the transfer and
-    revolution settings is devices.acquisition's default, and the dialog says which number."""
-    from echogui.core.planning import DEFAULT_SWEEP_SPEED_M_S, sweep_paths
+    """The sweep speed the app plans with is the bedside speed (10 mm scan lines; the accuracy
+    benchmarks keep the planner's 50 mm/s); a 0 in the transfer and revolution settings is
+    devices.acquisition's default (transfers at the gate's ceiling), and the dialog says which
+    number."""
+    from echogui.core.planning import BEDSIDE_SWEEP_SPEED_M_S, DEFAULT_SWEEP_SPEED_M_S, SCAN_HZ, sweep_paths
     from echogui.devices.acquisition import AcquisitionParams
+    from echogui.devices.safety import SafetyConfig
     from echogui.gui.settings import SettingsDialog
     from echogui.workflow.settings import AppSettings
 
     s = AppSettings()
-    assert s.sweep_speed_mm_s == 1000 * DEFAULT_SWEEP_SPEED_M_S == 50.0
+    assert s.sweep_speed_mm_s == 1000 * BEDSIDE_SWEEP_SPEED_M_S == 100.0
+    assert 1000 * BEDSIDE_SWEEP_SPEED_M_S / SCAN_HZ == 10.0  # mm between scan lines
     import inspect
 
     assert inspect.signature(sweep_paths).parameters["speed_m_s"].default == DEFAULT_SWEEP_SPEED_M_S
     assert s.acquisition_params() == AcquisitionParams()
-    d = AcquisitionParams()
-    assert d.revolutions_per_pose == 10 and d.move_speed_m_s == 0.20
+    d, gate = AcquisitionParams(), SafetyConfig()
+    assert d.revolutions_per_pose == 15
+    assert (d.move_speed_m_s, d.move_acc_m_s2) == (gate.max_tcp_speed_m_s, gate.max_tcp_acc_m_s2)
+    assert (d.joint_speed_rad_s, d.joint_acc_rad_s2) == (gate.max_joint_speed_rad_s, gate.max_joint_acc_rad_s2)
     dlg = SettingsDialog(s)
     qtbot.addWidget(dlg)
-    assert dlg.transfer_speed.specialValueText() == "default (200 mm/s)"
-    assert dlg.revolutions.specialValueText() == "default (10 rev)"
-    assert dlg.sweep_speed.value() == 50.0
+    assert dlg.transfer_speed.specialValueText() == "default (250 mm/s)"
+    assert dlg.revolutions.specialValueText() == "default (15 rev)"
+    assert dlg.sweep_speed.value() == 100.0
 
 
 def test_excepthook_shows_a_dialog_not_a_traceback(window, qtbot):

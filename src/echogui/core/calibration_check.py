@@ -136,7 +136,7 @@ def check_calibration(capture: dict, stored: CalibrationResult, params: CheckPar
     rms = float(np.sqrt(np.mean(np.concatenate(res_all) ** 2)))
     if offset > params.max_offset_m:
         passed, reason = False, (f"a board line sits {1000 * offset:.2f} mm off the stored plane: the LiDAR moved "
-                                 "on its holder (or the board on its table); calibrate again")
+                                 "on its holder (or the board on its table)")
     else:
         passed, reason = True, ""
     return CalibrationCheck(passed, reason, offset, per_offset, per_rms, rms, **base)

@@ -68,6 +68,9 @@ class AcquisitionParams:
     min_move_speed_m_s: float = 0.012
     # lifted waypoint between two calibration poses, above the higher of them
     lift_m: float = 0.10
+    # a joint move across the base at the safe height may first draw the TCP in to this
+    # distance from the base axis (shorter arc at the gate's TCP speed); 0: never
+    transfer_radius_m: float = 0.30
     # joint move at the safe height when no straight line there passes (e.g. across the base)
     joint_speed_rad_s: float = 1.05
     joint_acc_rad_s2: float = 1.4
@@ -85,14 +88,15 @@ class AcquisitionParams:
     # then starts where the first ended instead of travelling back over the chest); the
     # reconstruction places every sample by its own time stamp, so the direction is immaterial
     sweep_from_either_end: bool = True
-    # LiDAR revolutions recorded per calibration pose (1 s a pose at the C1's 10 Hz). Measured
-    # on the simulated world with the 20 planned poses: the median extrinsic error is 0.56 mm
-    # with 5 revolutions and 0.40 mm with 10; the calibration's own 1-sigma along the probe axis
-    # is 0.73 / 0.51 / 0.36 mm at 5 / 10 / 20. At 10 a calibration lands past 1 mm now and
-    # then (1.04 mm seen on the live world), so the end-to-end test, which holds the system to
-    # 1 mm / 0.2 deg, records 20 (tests/devices/test_end_to_end.py); at the bedside 20 would add
-    # ~20 s to every calibration for 0.15 mm of sigma, against a probe-point error of ~8 mm.
-    revolutions_per_pose: int = 10
+    # LiDAR revolutions recorded per calibration pose (0.1 s each at the C1's 10 Hz). The fast
+    # plan (core.planning.calibration_plan, the default) starts with these and then records as
+    # many as the measured line noise needs (core.calibration_schedule); its poses were chosen
+    # for 15 (at 10 it needs ~2 more poses, each ~1.2 s of moving, for the same sigma; at 20 the
+    # recording outgrows the moves saved). The fixed 20-pose protocol (calibrate(n_poses=20))
+    # records this many at every pose: measured there, the median extrinsic error is 0.56 mm
+    # with 5 revolutions and 0.40 mm with 10; the end-to-end test records 20
+    # (tests/devices/test_end_to_end.py).
+    revolutions_per_pose: int = 15
     lidar_timeout_s: float = 3.0  # no samples this long while recording: the LiDAR is gone
     save_interval_s: float = 1.0
     # the robot must hold the calibration pose while recording

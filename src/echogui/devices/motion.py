@@ -213,11 +213,32 @@ def plan_transfer(envelope: SafetyEnvelope, T_from, q_from, T_to, params: Acquis
     up[2, 3] = z
     across = A.copy()
     across[2, 3] = z
-    out = attempt("via the travel height", lambda: _chain(envelope, T_from, q_from, [up, across, A, T_to], params,
-                                                          allow_joint=(1,)))
-    if out is not None:
-        return out
+    routes = [attempt("via the travel height", lambda: _chain(envelope, T_from, q_from, [up, across, A, T_to], params,
+                                                              allow_joint=(1,)))]
+    if routes[0] is not None and any(m.kind == "joint" for m in routes[0]):
+        # A joint move across the base is slowed to the gate's TCP speed along its arc, whose
+        # length grows with the TCP's distance from the base axis: drawn in toward the axis
+        # first (and out again above the target) the arc is shorter. Kept when it is quicker.
+        up_in, across_in = _drawn_in(up, params.transfer_radius_m), _drawn_in(across, params.transfer_radius_m)
+        if up_in is not None or across_in is not None:
+            via = [up] + ([] if up_in is None else [up_in]) + ([across] if across_in is None else [across_in, across])
+            routes.append(attempt("via the travel height, drawn in", lambda: _chain(
+                envelope, T_from, q_from, via + [A, T_to], params, allow_joint=(len(via) - 1 - (across_in is not None),))))
+    routes = [r for r in routes if r is not None]
+    if routes:
+        return min(routes, key=lambda ms: sum(planned_duration(m) for m in ms))
     raise PlanRefused("the safety gate approves no path to the target: " + " | ".join(reasons), reasons)
+
+
+def _drawn_in(T: np.ndarray, radius_m: float) -> np.ndarray | None:
+    """T moved horizontally toward the base axis to `radius_m` from it (None if already inside)."""
+    xy = T[:2, 3]
+    r = float(np.hypot(*xy))
+    if radius_m <= 0 or r <= radius_m + 0.02:
+        return None
+    out = T.copy()
+    out[:2, 3] = xy * (radius_m / r)
+    return out
 
 
 def _tour_proxy(q_first: np.ndarray, poses, T_ft, params: AcquisitionParams) -> tuple[int, float]:

@@ -101,6 +101,7 @@ class SettingsDialog(QDialog):
         form.addRow("Pre-contact stand-off", self.standoff)
         form.addRow("Transfer speed", self.transfer_speed)
         form.addRow("Calibration: revolutions a pose", self.revolutions)
+        self.revolutions.setToolTip("At the first pose; then as many as the measured line noise needs")
         form.addRow("", self.evaluation)
         form.addRow("Sessions folder", self.sessions_dir)
         self.profile.currentIndexChanged.connect(self._sync_enabled)

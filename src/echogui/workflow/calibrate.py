@@ -51,13 +51,14 @@ def plan_poses(board_T_B: np.ndarray, T_B_C_now: np.ndarray | None, n_poses: int
 def fast_plan(board_T_B: np.ndarray, T_B_C_now: np.ndarray | None, schedule: ScheduleParams = ScheduleParams(),
               q_now: np.ndarray | None = None, params: AcquisitionParams = AcquisitionParams()) -> planning.CalibrationPlan:
     """The fast calibration's pose sequence (core.planning.calibration_plan) for the schedule's
-    targets, from where the robot stands (its pose and joints), at the transfer speeds."""
+    targets, from where the robot stands (its pose and joints), at the transfer speeds, with
+    `params.revolutions_per_pose` a pose until the first line is measured."""
     transfer = planning.TransferModel(speed_m_s=params.move_speed_m_s, acc_m_s2=params.move_acc_m_s2,
                                       joint_speed_rad_s=params.joint_speed_rad_s,
                                       joint_acc_rad_s2=params.joint_acc_rad_s2)
     return planning.calibration_plan(board_T_B, T_B_C_now, target_sigma_translation_m=schedule.target_sigma_translation_m,
                                      target_sigma_rotation_deg=schedule.target_sigma_rotation_deg, q_start=q_now,
-                                     transfer=transfer)
+                                     transfer=transfer, revolutions=int(params.revolutions_per_pose))
 
 
 def _start_pose(devices: DeviceSet, surface_points, params, retreat, T_B_C_now, progress, stop) -> np.ndarray:

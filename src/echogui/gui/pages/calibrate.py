@@ -29,7 +29,7 @@ class CalibratePage(Page):
 
     def __init__(self, controller, viewport=None, parent=None):
         super().__init__(controller, viewport, parent)
-        self.board_placed = QCheckBox("The board is on the bed and the LiDAR is above its middle")
+        self.board_placed = QCheckBox("The calibration board is on its side table, nothing on it or around it")
         self.layout_.addWidget(self.board_placed)
         row = QHBoxLayout()
         self.check_button = QPushButton("Check && reuse last calibration")
@@ -44,6 +44,8 @@ class CalibratePage(Page):
         self.layout_.addLayout(row)
         self.last_label = wrapped_label()
         self.layout_.addWidget(self.last_label)
+        self.check_label = wrapped_label()  # the quick check's verdict
+        self.layout_.addWidget(self.check_label)
         self.progress = QProgressBar()
         self.progress.setRange(0, 100)
         self.progress.setFormat("%p%")
@@ -233,6 +235,7 @@ class CalibratePage(Page):
             return
         c.set_failed("calibrate", None)
         self.pending = None
+        self.check_label.setText("")
         self.progress.setValue(0)
         self.progress.show()
         self._check_runner.start(Step(check_stored, c.devices, session, self._stored,
@@ -251,13 +254,18 @@ class CalibratePage(Page):
             self.controller.set_calibration(stored, f"reused {path} ({age}), checked", save=False)
             if self.controller.session is not None and not self.controller.offline:
                 self.controller.save("calibration", lambda s: s.save_calibration(stored))
-            self.progress_label.setText(
-                f"<b>Quick check passed</b>: the last calibration ({age}, residual "
-                f"{1000 * stored.overall_rms_m:.2f} mm RMS) is reused. {run.check.summary()}")
+            self.check_label.setText(
+                f"<b>Quick check passed</b>: reusing the last calibration ({age}, residual "
+                f"{1000 * stored.overall_rms_m:.2f} mm RMS); its board lines sit at most "
+                f"{1000 * run.check.offset_m:.2f} mm off the stored plane (limit "
+                f"{1000 * run.check.params['max_offset_m']:.2f} mm).")
             self.controller.message.emit("Calibration checked and reused")
         else:
-            self.progress_label.setText(f"<b>Quick check failed</b> — run a full calibration. {run.check.summary()}")
-            self.controller.error.emit("The last calibration no longer fits", run.check.reason)
+            c = self.controller
+            if c.calibration is not None and np.allclose(c.calibration.T_C_L, stored.T_C_L):
+                c.set_calibration(None, "the last calibration failed its check", save=False)
+            self.check_label.setText(f"<b>Quick check failed</b>: {run.check.reason}. Run a full calibration.")
+            c.error.emit("The last calibration no longer fits", run.check.reason)
         if self.viewport is not None:
             self.viewport.set_points("calibration_lines", run.board_points_B, point_size=2)
         self._refresh()
