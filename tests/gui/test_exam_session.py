@@ -22,13 +22,14 @@ def test_exam_on_the_simulated_world_writes_a_session_the_app_opens(window, qtbo
     out = tmp_path / "exam"
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "QT_QPA_PLATFORM")}
     env["PYTHONPATH"] = str(SRC) + os.pathsep + env.get("PYTHONPATH", "")
-    # 5 LiDAR revolutions a calibration pose instead of 10, as the GUI flow test does
+    # 5 LiDAR revolutions at the first calibration pose (then as the noise needs), as the GUI flow test does
     r = subprocess.run([sys.executable, "-m", "echogui", "exam", "--profile", "simulated", "-o", str(out),
                         "--revolutions", "5"], env=env, capture_output=True, text=True, timeout=840)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "at the pre-contact pose" in r.stdout
     stages = r.stderr.splitlines()
-    for stage in ("echogui exam: starting the simulated world", "echogui exam: recording pose 20/20",
+    assert any(s.startswith("echogui exam: recording pose 7/") for s in stages), stages[:40]
+    for stage in ("echogui exam: starting the simulated world",
                   "echogui exam: solving", "echogui exam: sweep 2/2", "echogui exam: reconstructing",
                   "echogui exam: registration", "echogui exam: arrived"):
         assert stage in stages, (stage, stages[-10:])
@@ -37,6 +38,7 @@ def test_exam_on_the_simulated_world_writes_a_session_the_app_opens(window, qtbo
     assert {"calibration_capture", "calibration", "sweeps", "raw_cloud", "clean_cloud", "pose"} <= set(manifest["files"])
     assert any("pre-contact" in e["message"] for e in manifest["events"])
     assert "Qt" not in r.stderr and "Traceback" not in r.stderr
+    assert "echogui exam: waiting for the estimator to load" not in stages  # warm long before it was needed
     pose = json.loads((out / "pose.json").read_text())
     assert pose["converged"] and pose["registration_info"]["atlas_excluded"] == ["male_stocky"]
     assert manifest["files"]["pose"]["params"]["exclude_subject"] == "male_stocky"

@@ -100,6 +100,11 @@ class EstimatorService:
         except queue.Empty:
             return None
 
+    def _ready_queued(self) -> bool:
+        """The warm-up's ready frame has arrived and waits, unread, at the head of the queue."""
+        with self._frames.mutex:
+            return bool(self._frames.queue) and bool(self._frames.queue[0][0].get("ready"))
+
     def _died(self) -> ChildFailed:
         tail = [ln for ln in self._stderr if ln.strip()][-1:]
         code = None if self._proc is None else self._proc.poll()
@@ -121,7 +126,7 @@ class EstimatorService:
             except (BrokenPipeError, OSError):
                 self._restart()
                 raise self._died() from None
-            if self.ready_info is None:
+            if self.ready_info is None and not self._ready_queued():
                 progress("waiting for the estimator to load", 0.0)
             stop_sent = None
             while True:

@@ -265,6 +265,7 @@ class CalibratePage(Page):
             if c.calibration is not None and np.allclose(c.calibration.T_C_L, stored.T_C_L):
                 c.set_calibration(None, "the last calibration failed its check", save=False)
             self.check_label.setText(f"<b>Quick check failed</b>: {run.check.reason}. Run a full calibration.")
+            self.progress_label.setText("")  # not the check's last progress stage
             c.error.emit("The last calibration no longer fits", run.check.reason)
         if self.viewport is not None:
             self.viewport.set_points("calibration_lines", run.board_points_B, point_size=2)
