@@ -27,7 +27,10 @@ def add_arguments(p):
     p.add_argument("--revolutions", type=int, default=0,
                    help="LiDAR revolutions recorded at each calibration pose (0: the app's default)")
     p.add_argument("--clearance-m", type=float, default=0.10, help="sweep clearance d_safe above the chest")
-    p.add_argument("--sweep-speed-m-s", type=float, default=None, help="default: the planner's 0.05")
+    p.add_argument("--sweep-speed-m-s", type=float, default=None,
+                   help="default: the bedside speed, 0.10 (10 mm between scan lines)")
+    p.add_argument("--previous", metavar="SESSION_DIR",
+                   help="a previous examination of this patient: sweep only the chest it found")
     p.add_argument("--template", choices=("male", "female", "auto"), default="auto")
     axis_argument(p, "--head-axis", "+y", "patient's head direction in {B}")
     axis_argument(p, "--anterior-axis", "+z", "out of the patient's chest in {B}")
@@ -47,6 +50,7 @@ def _check(name: str, value: float, lo: float, hi: float) -> None:
 def options_from(args):
     """ExamOptions from the parsed arguments; InputError for values out of range."""
     import dataclasses
+    from pathlib import Path
 
     from echogui.core.calibration import load_calibration
     from echogui.core.estimate import check_axes
@@ -70,6 +74,10 @@ def options_from(args):
             from echogui.core.errors import InputError
 
             raise InputError(f"no phantom named {args.phantom!r} (known: {', '.join(known)})")
+    if args.previous and not Path(args.previous, "session.json").is_file():
+        from echogui.core.errors import InputError
+
+        raise InputError("--previous: not a session folder (no session.json)", Path(args.previous))
     acquisition = AcquisitionParams()
     if args.revolutions:
         acquisition = dataclasses.replace(acquisition, revolutions_per_pose=args.revolutions)
@@ -79,6 +87,7 @@ def options_from(args):
     return ExamOptions(profile=profile, acquisition=acquisition,
                        calibration=load_calibration(args.calibration) if args.calibration else None,
                        clearance_m=args.clearance_m, sweep_speed_m_s=sweep_speed, template=args.template,
+                       previous_session=Path(args.previous) if args.previous else None,
                        head_axis=args.head_axis, anterior_axis=args.anterior_axis, standoff_m=args.standoff_m,
                        move_speed_m_s=args.move_speed_m_s, move=not args.no_move)
 

@@ -134,6 +134,19 @@ def load_phantom(name: str, directory: Path | None = None) -> Phantom:
     )
 
 
+def phantom_landmarks(name: str, directory: Path | None = None) -> dict[str, np.ndarray]:
+    """A shipped phantom's anatomical landmarks in its {P} (`Phantom.landmarks_m`) from its
+    JSON alone, without reading the mesh."""
+    d = paths.PHANTOMS_DIR if directory is None else Path(directory)
+    json_path = d / f"{name}.json"
+    if not json_path.is_file():
+        raise InputError(f"no phantom named {name!r}", json_path)
+    landmarks = _read_json(json_path).get("landmarks_m", {})
+    if not isinstance(landmarks, dict):
+        raise InputError("'landmarks_m' must be an object", json_path)
+    return {k: _vector(landmarks, k, json_path) for k in landmarks}
+
+
 def load_bed(path: Path | None = None) -> Mesh:
     """The mattress in {P}: 0.90 x 2.00 x 0.18 m, top surface z = 0."""
     return _read_mesh(paths.RESOURCES_DIR / "bed.ply" if path is None else Path(path))

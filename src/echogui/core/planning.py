@@ -2,7 +2,8 @@
 
 Everything here is pure geometry on the robot's prior knowledge: where the board and the bed
 are (the work-cell layout), and the LiDAR mount as designed (the CAD value of T_C_L, which
-calibration then refines). Nothing here reads a scan.
+calibration then refines). Nothing here reads a scan, except `chest_from_body`, which takes a
+body an earlier examination found.
 
 Work-cell layout (`WorkcellLayout`, default `DEFAULT_LAYOUT`)
 ------------------------------------------------------------
@@ -192,6 +193,66 @@ def chest_region(layout: WorkcellLayout = DEFAULT_LAYOUT) -> ChestRegion:
     return ChestRegion(center_B=(layout.T_B_bed @ c_P)[:3], head_axis=R @ [0.0, 1.0, 0.0],
                        anterior_axis=R @ [0.0, 0.0, 1.0], length_m=y1 - y0,
                        half_width_m=layout.chest_half_width_m)
+
+
+# What the chest of a body found on an earlier look spans along the head axis: the atlases'
+# own chest crop (core.atlas.build_atlas: 8 cm below the xiphisternal junction to 3 cm above
+# the sternoclavicular joints), the part of the body the registration compares. Measured
+# (benchmarks/sweep_coverage.py, 11 phantoms, one placement each, 'ours' leave-one-out, 100
+# mm/s, the chest found by a first simulated examination): e_par median / max 5.7 / 14.7 mm
+# over the layout's envelope (2 x 440 mm swept), 4.5 / 14.3 mm over the found chest (median
+# 735 mm swept: 1.4 s less sweeping); starting 12 cm below the xiphoid 4.6 / 13.4 mm (786 mm),
+# 15 cm 4.9 / 10.9 mm (846 mm). Each patient's error moves by a few mm either way with the
+# sweeps' placement (female_muscular 5.7 -> 9.0-10.2 mm at all three, male_thin 9.2 -> 1.9-
+# 8.3): the registration's spread, no trend with the length.
+CHEST_BELOW_XIPHOID_M = 0.08
+CHEST_ABOVE_CLAVICLE_M = 0.03
+
+
+def chest_from_body(nominal: ChestRegion, landmarks_B: dict | None = None, body_points_B: np.ndarray | None = None,
+                    *, below_xiphoid_m: float = CHEST_BELOW_XIPHOID_M, above_clavicle_m: float = CHEST_ABOVE_CLAVICLE_M,
+                    max_shift_m: float = 0.05, skin_margin_m: float = 0.01) -> tuple[ChestRegion, dict]:
+    """The chest envelope for the sweeps from a body already seen (a previous examination's
+    registered atlas, `landmarks_B`: 'xiphisternal_junction' and 'sternoclavicular_joint_left'/
+    '_right' in {B}; its scan, `body_points_B`), instead of the layout's envelope for any adult.
+
+    Along the head axis the chest runs from `below_xiphoid_m` below the xiphisternal junction
+    to `above_clavicle_m` beyond the higher sternoclavicular joint, each end kept within
+    `max_shift_m` of the nominal envelope's (a misregistered look cannot send the sweeps
+    elsewhere). The chest top stays the nominal one unless the body rises above it (the 99th
+    percentile of the points over the chest's footprint + `skin_margin_m`): never lower, so
+    each sweep's LiDAR footprint across the body is what the nominal plan gives. Returns the
+    region and what was used ({'length_m', 'ends_m' (along the head axis from the nominal
+    centre), 'top_raised_m', 'from'})."""
+    head, ant, left = _unit(nominal.head_axis), _unit(nominal.anterior_axis), nominal.left_axis
+    c0 = np.asarray(nominal.center_B, float)
+    lo0, hi0 = -0.5 * nominal.length_m, 0.5 * nominal.length_m
+    lo, hi, used = lo0, hi0, []
+    if landmarks_B is not None:
+        xs = np.asarray(landmarks_B["xiphisternal_junction"], float)
+        sc = [np.asarray(landmarks_B[k], float) for k in ("sternoclavicular_joint_left", "sternoclavicular_joint_right")
+              if k in landmarks_B]
+        if not sc:
+            raise ValueError("no sternoclavicular joint among the landmarks")
+        lo = float((xs - c0) @ head - below_xiphoid_m)
+        hi = float(max((p - c0) @ head for p in sc) + above_clavicle_m)
+        if hi - lo < 0.10:
+            raise ValueError(f"the chest found is {1000 * (hi - lo):.0f} mm long: not a chest")
+        lo = float(np.clip(lo, lo0 - max_shift_m, lo0 + max_shift_m))
+        hi = float(np.clip(hi, hi0 - max_shift_m, hi0 + max_shift_m))
+        used.append("landmarks")
+    raised = 0.0
+    if body_points_B is not None and len(body_points_B):
+        d = np.asarray(body_points_B, float) - c0
+        a, h, lt = d @ ant, d @ head, d @ left
+        over = (h >= lo) & (h <= hi) & (np.abs(lt) <= nominal.half_width_m)
+        if np.count_nonzero(over) >= 100:
+            raised = max(0.0, float(np.percentile(a[over], 99.0)) + skin_margin_m)
+            used.append("body points")
+    center = c0 + head * (0.5 * (lo + hi)) + ant * raised
+    region = ChestRegion(center_B=center, head_axis=nominal.head_axis, anterior_axis=nominal.anterior_axis,
+                         length_m=hi - lo, half_width_m=nominal.half_width_m)
+    return region, {"length_m": hi - lo, "ends_m": [lo, hi], "top_raised_m": raised, "from": used}
 
 
 # ---------------------------------------------------------------------------------------

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from echogui.core.calibration import CalibrationResult
+from echogui.core.errors import InputError
 from echogui.core.planning import BEDSIDE_SWEEP_SPEED_M_S
 from echogui.core.session import Session
 from echogui.devices.acquisition import AcquisitionParams
@@ -25,7 +26,7 @@ from echogui.workflow.estimate import estimate_params
 from echogui.workflow.estimator_service import EstimatorService
 from echogui.workflow.examination import Examination
 from echogui.workflow.move import move_to_pose, precontact_pose
-from echogui.workflow.sweeps import plan_sweeps, run_sweeps
+from echogui.workflow.sweeps import chest_from_session, plan_sweeps, run_sweeps
 
 
 class ExamFailed(RuntimeError):
@@ -46,6 +47,9 @@ class ExamOptions:
     n_poses: int | None = None  # None: the fast calibration; N: the fixed D-optimal set of N
     clearance_m: float = 0.10  # d_safe between the LiDAR sweep and the body
     sweep_speed_m_s: float = BEDSIDE_SWEEP_SPEED_M_S
+    # a previous examination of this patient (its session folder): the sweeps cover the chest it
+    # found (workflow.sweeps.chest_from_session) instead of the layout's envelope for any adult
+    previous_session: Path | None = None
     template: str = "auto"
     head_axis: str = "+y"
     anterior_axis: str = "+z"
@@ -122,8 +126,17 @@ def _calibrate(exam: Examination, devices: DeviceSet, options: ExamOptions, prog
 def _sweep(exam: Examination, devices: DeviceSet, options: ExamOptions, progress: Progress,
            stop: StopToken | None) -> None:
     T_C_L = exam.calibration.T_C_L
+    chest = None
+    if options.previous_session is not None:
+        try:
+            chest = chest_from_session(options.previous_session, devices.layout)
+        except (InputError, ValueError) as exc:  # the envelope then: never worse than without it
+            progress(f"sweeps over the layout's chest envelope (the previous examination: {exc})", 0.0)
+        else:
+            progress(f"sweeps over the {chest.summary()}", 0.0)
+            exam.session.log_event("sweeps over the chest of a previous examination", **chest.info)
     plan = plan_sweeps(devices, T_C_L, clearance_m=options.clearance_m, speed_m_s=options.sweep_speed_m_s,
-                       params=options.acquisition)
+                       params=options.acquisition, chest=chest)
     if not plan.all_approved:
         refusals = [f"sweep {i + 1}: {'; '.join(r)}" for i, (ok, r) in enumerate(plan.verdicts) if not ok]
         raise ExamFailed("sweeps", "the safety gate refuses the plan: " + " | ".join(refusals))

@@ -31,6 +31,7 @@ class PlannedSweeps:
     paths: list[planning.SweepPath]
     verdicts: list[tuple[bool, list[str]]]  # (approved, the gate's reasons if not) per path
     approved: list[ApprovedMotion | None]
+    chest: "FoundChest | None" = None  # the chest they were planned over (None: the layout's envelope)
 
     @property
     def all_approved(self) -> bool:
@@ -45,10 +46,52 @@ class SweepRun:
     message: str = ""  # why it stopped early
 
 
+@dataclass
+class FoundChest:
+    """The chest of a body seen before (`chest_from_session`) for `plan_sweeps`."""
+
+    region: planning.ChestRegion
+    info: dict  # planning.chest_from_body's, + 'session' and 'atlas'
+
+    def summary(self) -> str:
+        lo, hi = self.info["ends_m"]
+        return (f"chest {1000 * self.info['length_m']:.0f} mm long from the examination {self.info['session']} "
+                f"(atlas {self.info['atlas']}"
+                + (f", chest top raised {1000 * self.info['top_raised_m']:.0f} mm" if self.info["top_raised_m"] else "")
+                + ")")
+
+
+def chest_from_session(path, layout: planning.WorkcellLayout) -> FoundChest:
+    """The chest found by a previous examination of the same patient (a session folder with a
+    pose from an atlas method: its best atlas' landmarks mapped into {B} by the fit's
+    similarity T_B_template; its cleaned cloud for the chest top), for shorter sweeps
+    (planning.chest_from_body). Raises InputError or ValueError when the session has none."""
+    from echogui.core.errors import InputError
+    from echogui.core.io import read_cloud_ply
+    from echogui.core.phantoms import phantom_landmarks
+
+    session = Session.open(path, strict=False)
+    if not session.has("pose"):
+        raise InputError("no pose in this session", session.path)
+    pose = session.load_pose()
+    atlas = (pose.get("registration_info") or {}).get("best_atlas")
+    if not atlas or pose.get("T_B_template") is None:
+        raise InputError(f"its pose was not found by an atlas method (method {pose.get('method')!r})", session.path)
+    if not pose.get("converged"):
+        raise InputError("its pose did not converge", session.path)
+    T = np.asarray(pose["T_B_template"], float)
+    lm = {k: T[:3, :3] @ v + T[:3, 3] for k, v in phantom_landmarks(atlas).items()}
+    body = read_cloud_ply(session.file("clean_cloud"))[0] if session.has("clean_cloud") else None
+    region, info = planning.chest_from_body(planning.chest_region(layout), lm, body)
+    info.update(session=str(session.path), atlas=str(atlas))
+    return FoundChest(region, info)
+
+
 def plan_sweeps(devices: DeviceSet, T_C_L: np.ndarray, *, clearance_m: float, speed_m_s: float,
-                params: AcquisitionParams = AcquisitionParams()) -> PlannedSweeps:
-    """The two sweeps over the left chest at `clearance_m`, each with the gate's verdict."""
-    region = planning.chest_region(devices.layout)
+                params: AcquisitionParams = AcquisitionParams(), chest: FoundChest | None = None) -> PlannedSweeps:
+    """The two sweeps over the left chest at `clearance_m`, each with the gate's verdict: over
+    the layout's chest envelope, or over `chest` (a previous examination's, `chest_from_session`)."""
+    region = planning.chest_region(devices.layout) if chest is None else chest.region
     paths = planning.sweep_paths(region, np.asarray(T_C_L), clearance_m=clearance_m, speed_m_s=speed_m_s)
     verdicts, approved = [], []
     for p in paths:
@@ -60,7 +103,7 @@ def plan_sweeps(devices: DeviceSet, T_C_L: np.ndarray, *, clearance_m: float, sp
         else:
             verdicts.append((True, []))
             approved.append(m)
-    return PlannedSweeps(list(paths), verdicts, approved)
+    return PlannedSweeps(list(paths), verdicts, approved, chest)
 
 
 def live_points(block: SampleBlock, robot: Robot, T_C_L: np.ndarray) -> np.ndarray:

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 from PySide6.QtCore import Slot
-from PySide6.QtWidgets import QHBoxLayout, QProgressBar, QPushButton
+from PySide6.QtWidgets import QFileDialog, QHBoxLayout, QProgressBar, QPushButton
 
 from echogui.gui.workers import Step
-from echogui.workflow.sweeps import PlannedSweeps, SweepRun, plan_sweeps, run_sweeps
+from echogui.workflow.sweeps import FoundChest, PlannedSweeps, SweepRun, chest_from_session, plan_sweeps, run_sweeps
 from echogui.gui.pages.base import Page, ThrottledText, wrapped_label
 
 class SweepsPage(Page):
@@ -23,10 +23,18 @@ class SweepsPage(Page):
         self.plan_button = QPushButton("Plan sweeps")
         self.start_button = QPushButton("Start sweeps")
         self.abort_button = QPushButton("Abort")
-        for b in (self.plan_button, self.start_button, self.abort_button):
+        self.previous_button = QPushButton("Previous examination…")
+        self.previous_button.setToolTip("Sweep only the chest a previous examination of this patient found "
+                                        "(shorter sweeps); without one, the bed's chest envelope for any adult")
+        self.forget_button = QPushButton("Chest envelope")
+        self.forget_button.setToolTip("Plan over the bed's chest envelope again")
+        for b in (self.plan_button, self.start_button, self.abort_button, self.previous_button, self.forget_button):
             row.addWidget(b)
         row.addStretch(1)
         self.layout_.addLayout(row)
+        self.chest_label = wrapped_label("Sweeps over the bed's chest envelope.")
+        self.layout_.addWidget(self.chest_label)
+        self.previous: FoundChest | None = None  # the chest a previous examination found
         self.verdict = wrapped_label("No plan yet.")
         self.verdict.setWordWrap(True)
         self.layout_.addWidget(self.verdict)
@@ -51,6 +59,8 @@ class SweepsPage(Page):
         self.plan_button.clicked.connect(self.start_plan)
         self.start_button.clicked.connect(self.start_sweeps)
         self.abort_button.clicked.connect(self.abort)
+        self.previous_button.clicked.connect(self.choose_previous)
+        self.forget_button.clicked.connect(lambda: self.use_previous(None))
         for sig in (controller.devices_changed, controller.calibration_changed, controller.cloud_changed):
             sig.connect(self._refresh)
         controller.session_changed.connect(self._on_session_changed)
@@ -77,6 +87,8 @@ class SweepsPage(Page):
         approved = self.plan is not None and self.plan.all_approved
         self.start_button.setEnabled(can and approved and not busy)
         self.abort_button.setEnabled(self._sweep_runner.running)
+        self.previous_button.setEnabled(not busy)
+        self.forget_button.setEnabled(self.previous is not None and not busy)
         if c.raw_cloud is not None and not busy:
             n = len(c.raw_cloud.points)
             self.points_label.setText(f"Raw cloud: {n:,} points" + ("" if c.sweeps_complete or c.offline
@@ -86,6 +98,37 @@ class SweepsPage(Page):
         self._refresh()
 
     @Slot()
+    def choose_previous(self) -> None:
+        path = QFileDialog.getExistingDirectory(self, "A previous examination of this patient",
+                                                self.controller.settings.sessions_dir)
+        if path:
+            self.use_previous(path)
+
+    def use_previous(self, path) -> bool:
+        """Plan the next sweeps over the chest the examination in `path` found (None: over the
+        bed's chest envelope). False, with the reason shown, when that session has none."""
+        c = self.controller
+        if path is None:
+            self.previous = None
+            self.chest_label.setText("Sweeps over the bed's chest envelope.")
+        else:
+            layout = c.devices.layout if c.devices is not None else None
+            try:
+                from echogui.core.planning import DEFAULT_LAYOUT
+
+                found = chest_from_session(path, layout or DEFAULT_LAYOUT)
+            except Exception as exc:  # InputError, ValueError: that session cannot say
+                c.error.emit("That examination gives no chest to sweep", str(exc))
+                self._refresh()
+                return False
+            self.previous = found
+            self.chest_label.setText(f"Sweeps over the {found.summary()}.")
+        self.plan = None  # planned over the other chest
+        self.verdict.setText("No plan yet.")
+        self._refresh()
+        return True
+
+    @Slot()
     def start_plan(self) -> None:
         c = self.controller
         if self.busy or not c.connected or c.calibration is None:
@@ -93,8 +136,10 @@ class SweepsPage(Page):
         self.plan = None  # the robot or the calibration may have changed since the last plan
         self.verdict.setText("Planning…")
         o, T_C_L = c.settings.exam_options(), np.asarray(c.calibration.T_C_L)
+        chest = self.previous
         self._plan_runner.start(lambda _ctx: plan_sweeps(c.devices, T_C_L, clearance_m=o.clearance_m,
-                                                         speed_m_s=o.sweep_speed_m_s, params=o.acquisition))
+                                                         speed_m_s=o.sweep_speed_m_s, params=o.acquisition,
+                                                         chest=chest))
         self._refresh()
 
     @Slot(object)
