@@ -4,7 +4,7 @@
     python tools/screenshots.py --calibration-check [--out docs/screenshots/calibration-check]
 
 Re-runs itself under xvfb-run when there is no X display (the 3D view needs one).
-Live mode (default): the real bedside flow on the simulated world — Connect, 20-pose
+Live mode (default): the real bedside flow on the simulated world — Connect, the fast
 calibration, the two sweeps with live points, estimate, review and the move to the
 pre-contact pose. Offline mode: a session made from the offline simulator's captures, opened
 with File → Open. `--calibration-check`: the Calibrate page's fast calibration and its quick
