@@ -22,7 +22,7 @@ def test_exam_on_the_simulated_world_writes_a_session_the_app_opens(window, qtbo
     out = tmp_path / "exam"
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "QT_QPA_PLATFORM")}
     env["PYTHONPATH"] = str(SRC) + os.pathsep + env.get("PYTHONPATH", "")
-    # 5 LiDAR revolutions a calibration pose instead of 10, as the GUI flow test does
+    # 5 LiDAR revolutions at the first calibration pose (then as the noise needs), as the GUI flow test does.
     # A widened patient (right arm 50° abducted, 7.5 cm off-centre, breathing: test_flow.py's).
     # Its live captures differ run to run (real-time timing) and put the predicted error at
     # 9-11 mm, around the 11 mm bound: either outcome is legitimate and each is checked.
@@ -34,7 +34,8 @@ def test_exam_on_the_simulated_world_writes_a_session_the_app_opens(window, qtbo
     converged = r.returncode == 0
     assert pose["converged"] is converged and pose["method"] == "ours"
     stages = r.stderr.splitlines()
-    for stage in ("echogui exam: starting the simulated world", "echogui exam: recording pose 20/20",
+    assert any(s.startswith("echogui exam: recording pose 7/") for s in stages), stages[:40]
+    for stage in ("echogui exam: starting the simulated world",
                   "echogui exam: solving", "echogui exam: sweep 2/2", "echogui exam: reconstructing",
                   "echogui exam: registration"):
         assert stage in stages, (stage, stages[-10:])
@@ -58,6 +59,7 @@ def test_exam_on_the_simulated_world_writes_a_session_the_app_opens(window, qtbo
     # a population body is in no model: nothing left out
     assert pose["registration_info"]["shape_model"]["excluded"] == []
     assert manifest["files"]["pose"]["params"]["exclude_subject"] is None
+    assert "echogui exam: waiting for the estimator to load" not in stages  # warm long before it was needed
 
     assert window.open_session(out)
     c, wz = window.controller, window.wizard

@@ -2,7 +2,8 @@
 
 Everything here is pure geometry on the robot's prior knowledge: where the board and the bed
 are (the work-cell layout), and the LiDAR mount as designed (the CAD value of T_C_L, which
-calibration then refines). Nothing here reads a scan.
+calibration then refines). Nothing here reads a scan, except `chest_from_body`, which takes a
+body an earlier examination found.
 
 Work-cell layout (`WorkcellLayout`, default `DEFAULT_LAYOUT`)
 ------------------------------------------------------------
@@ -69,6 +70,24 @@ NOMINAL_T_F_C = kin.tcp_transform(kin.DEFAULT_TCP_OFFSET_M)
 # estimate at. Slower sweeps only add points that the voxel filter removes again (20 mm/s:
 # 2 mm lines, 44 s of sweeping for the two sweeps instead of 18 s).
 DEFAULT_SWEEP_SPEED_M_S = 0.05
+
+# The bedside sweep speed: as fast as the line spacing the estimate needs allows. The C1 draws
+# SCAN_HZ lines a second, so a speed v spaces them v / SCAN_HZ apart. Measured
+# (11 shipped phantoms, one placement each, method 'ours', simulated sweeps): the probe-point
+# error at 5 / 8 / 10 mm lines (50 / 80 / 100 mm/s) is median 5.0 / 3.6 / 5.1 mm, max 12.0 /
+# 53.2 (one fit not converged) / 13.2 mm: 10 mm lines, twice the registration's 5 mm voxel,
+# cost nothing measurable, and halve the 18 s of sweeping. DEFAULT_SWEEP_SPEED_M_S above stays
+# the speed the accuracy benchmarks measure the estimate at.
+SCAN_HZ = 10.0
+BEDSIDE_LINE_SPACING_M = 0.010
+
+
+def sweep_speed_for(line_spacing_m: float = BEDSIDE_LINE_SPACING_M, scan_hz: float = SCAN_HZ) -> float:
+    """The sweep speed that spaces the LiDAR's scan lines `line_spacing_m` apart."""
+    return float(line_spacing_m) * float(scan_hz)
+
+
+BEDSIDE_SWEEP_SPEED_M_S = sweep_speed_for()
 
 
 # ---------------------------------------------------------------------------------------
@@ -174,6 +193,66 @@ def chest_region(layout: WorkcellLayout = DEFAULT_LAYOUT) -> ChestRegion:
     return ChestRegion(center_B=(layout.T_B_bed @ c_P)[:3], head_axis=R @ [0.0, 1.0, 0.0],
                        anterior_axis=R @ [0.0, 0.0, 1.0], length_m=y1 - y0,
                        half_width_m=layout.chest_half_width_m)
+
+
+# What the chest of a body found on an earlier look spans along the head axis: the atlases'
+# own chest crop (core.atlas.build_atlas: 8 cm below the xiphisternal junction to 3 cm above
+# the sternoclavicular joints), the part of the body the registration compares. Measured
+# (benchmarks/sweep_coverage.py, 11 phantoms, one placement each, 'ours' leave-one-out, 100
+# mm/s, the chest found by a first simulated examination): e_par median / max 5.7 / 14.7 mm
+# over the layout's envelope (2 x 440 mm swept), 4.5 / 14.3 mm over the found chest (median
+# 735 mm swept: 1.4 s less sweeping); starting 12 cm below the xiphoid 4.6 / 13.4 mm (786 mm),
+# 15 cm 4.9 / 10.9 mm (846 mm). Each patient's error moves by a few mm either way with the
+# sweeps' placement (female_muscular 5.7 -> 9.0-10.2 mm at all three, male_thin 9.2 -> 1.9-
+# 8.3): the registration's spread, no trend with the length.
+CHEST_BELOW_XIPHOID_M = 0.08
+CHEST_ABOVE_CLAVICLE_M = 0.03
+
+
+def chest_from_body(nominal: ChestRegion, landmarks_B: dict | None = None, body_points_B: np.ndarray | None = None,
+                    *, below_xiphoid_m: float = CHEST_BELOW_XIPHOID_M, above_clavicle_m: float = CHEST_ABOVE_CLAVICLE_M,
+                    max_shift_m: float = 0.05, skin_margin_m: float = 0.01) -> tuple[ChestRegion, dict]:
+    """The chest envelope for the sweeps from a body already seen (a previous examination's
+    registered atlas, `landmarks_B`: 'xiphisternal_junction' and 'sternoclavicular_joint_left'/
+    '_right' in {B}; its scan, `body_points_B`), instead of the layout's envelope for any adult.
+
+    Along the head axis the chest runs from `below_xiphoid_m` below the xiphisternal junction
+    to `above_clavicle_m` beyond the higher sternoclavicular joint, each end kept within
+    `max_shift_m` of the nominal envelope's (a misregistered look cannot send the sweeps
+    elsewhere). The chest top stays the nominal one unless the body rises above it (the 99th
+    percentile of the points over the chest's footprint + `skin_margin_m`): never lower, so
+    each sweep's LiDAR footprint across the body is what the nominal plan gives. Returns the
+    region and what was used ({'length_m', 'ends_m' (along the head axis from the nominal
+    centre), 'top_raised_m', 'from'})."""
+    head, ant, left = _unit(nominal.head_axis), _unit(nominal.anterior_axis), nominal.left_axis
+    c0 = np.asarray(nominal.center_B, float)
+    lo0, hi0 = -0.5 * nominal.length_m, 0.5 * nominal.length_m
+    lo, hi, used = lo0, hi0, []
+    if landmarks_B is not None:
+        xs = np.asarray(landmarks_B["xiphisternal_junction"], float)
+        sc = [np.asarray(landmarks_B[k], float) for k in ("sternoclavicular_joint_left", "sternoclavicular_joint_right")
+              if k in landmarks_B]
+        if not sc:
+            raise ValueError("no sternoclavicular joint among the landmarks")
+        lo = float((xs - c0) @ head - below_xiphoid_m)
+        hi = float(max((p - c0) @ head for p in sc) + above_clavicle_m)
+        if hi - lo < 0.10:
+            raise ValueError(f"the chest found is {1000 * (hi - lo):.0f} mm long: not a chest")
+        lo = float(np.clip(lo, lo0 - max_shift_m, lo0 + max_shift_m))
+        hi = float(np.clip(hi, hi0 - max_shift_m, hi0 + max_shift_m))
+        used.append("landmarks")
+    raised = 0.0
+    if body_points_B is not None and len(body_points_B):
+        d = np.asarray(body_points_B, float) - c0
+        a, h, lt = d @ ant, d @ head, d @ left
+        over = (h >= lo) & (h <= hi) & (np.abs(lt) <= nominal.half_width_m)
+        if np.count_nonzero(over) >= 100:
+            raised = max(0.0, float(np.percentile(a[over], 99.0)) + skin_margin_m)
+            used.append("body points")
+    center = c0 + head * (0.5 * (lo + hi)) + ant * raised
+    region = ChestRegion(center_B=center, head_axis=nominal.head_axis, anterior_axis=nominal.anterior_axis,
+                         length_m=hi - lo, half_width_m=nominal.half_width_m)
+    return region, {"length_m": hi - lo, "ends_m": [lo, hi], "top_raised_m": raised, "from": used}
 
 
 # ---------------------------------------------------------------------------------------
@@ -388,23 +467,27 @@ def _reachable(T_B_C, T_F_C, min_wrist_deg: float = 20.0, min_elbow_deg: float =
                 and np.hypot(*kin.wrist_centre(T_B_F)[:2]) > min_radius_m)
 
 
-def calibration_poses(board_T_B: np.ndarray = DEFAULT_LAYOUT.board_T_B, n: int = 20,
-                      standoff_m: tuple | None = None, seed: int = 0,
-                      T_C_L: np.ndarray = NOMINAL_T_C_L, board_size_m=(0.6, 0.9),
-                      sector_deg=SECTOR_DEG, T_F_C: np.ndarray = NOMINAL_T_F_C,
-                      params: CalibrationPlanParams | None = None) -> np.ndarray:
-    """K = n diverse TCP poses T_B_C over the board, (n,4,4).
+_CANDIDATES: dict = {}
 
-    Candidates: the sector's centre ray aimed at a random point of the board's central area
-    from a random stand-off, the scan line yawed up to ±`yaw_deg` and the LiDAR tilted up to
-    ±`tilt_deg` about two axes (within its scan plane, and out of it). A candidate is kept when
-    the whole sector lands on the board (margins, incidence), the tip clears the board, and
-    the UR5e can reach it. From those, n are chosen greedily for the largest information
-    (D-optimal: each pick maximises log det of the accumulated J^T J of the plane residuals),
-    then ordered as a short tour. Raises ValueError when fewer than n candidates survive or the
-    result fails the predicted-uncertainty check (`predicted_uncertainty`).
-    """
-    p = params or CalibrationPlanParams()
+
+def _calibration_candidates(board_T_B, standoff_m, seed, T_C_L, board_size_m, sector_deg, T_F_C,
+                            p: CalibrationPlanParams) -> list:
+    """Random TCP poses over the board that see it with the whole sector and that the arm
+    reaches (`calibration_poses`' candidates; same seed, same candidates). Memoised: a second
+    calibration or check in the same process plans in a fraction of the time."""
+    key = (np.asarray(board_T_B, float).tobytes(), standoff_m, seed, np.asarray(T_C_L, float).tobytes(),
+           tuple(board_size_m), tuple(sector_deg), np.asarray(T_F_C, float).tobytes(), p)
+    hit = _CANDIDATES.get(key)
+    if hit is None:
+        hit = _CANDIDATES[key] = _draw_candidates(board_T_B, standoff_m, seed, T_C_L, board_size_m, sector_deg,
+                                                  T_F_C, p)
+        while len(_CANDIDATES) > 8:
+            _CANDIDATES.pop(next(iter(_CANDIDATES)))
+    return [T.copy() for T in hit]
+
+
+def _draw_candidates(board_T_B, standoff_m, seed, T_C_L, board_size_m, sector_deg, T_F_C,
+                     p: CalibrationPlanParams) -> list:
     lo, hi = standoff_m if standoff_m is not None else p.standoff_m
     rng = np.random.default_rng(seed)
     board_T_B = np.asarray(board_T_B, dtype=float)
@@ -435,6 +518,28 @@ def calibration_poses(board_T_B: np.ndarray = DEFAULT_LAYOUT.board_T_B, n: int =
         if not _reachable(T_B_C, T_F_C):
             continue
         cands.append(T_B_C)
+    return cands
+
+
+def calibration_poses(board_T_B: np.ndarray = DEFAULT_LAYOUT.board_T_B, n: int = 20,
+                      standoff_m: tuple | None = None, seed: int = 0,
+                      T_C_L: np.ndarray = NOMINAL_T_C_L, board_size_m=(0.6, 0.9),
+                      sector_deg=SECTOR_DEG, T_F_C: np.ndarray = NOMINAL_T_F_C,
+                      params: CalibrationPlanParams | None = None) -> np.ndarray:
+    """K = n diverse TCP poses T_B_C over the board, (n,4,4).
+
+    Candidates: the sector's centre ray aimed at a random point of the board's central area
+    from a random stand-off, the scan line yawed up to ±`yaw_deg` and the LiDAR tilted up to
+    ±`tilt_deg` about two axes (within its scan plane, and out of it). A candidate is kept when
+    the whole sector lands on the board (margins, incidence), the tip clears the board, and
+    the UR5e can reach it. From those, n are chosen greedily for the largest information
+    (D-optimal: each pick maximises log det of the accumulated J^T J of the plane residuals),
+    then ordered as a short tour. Raises ValueError when fewer than n candidates survive or the
+    result fails the predicted-uncertainty check (`predicted_uncertainty`).
+    """
+    p = params or CalibrationPlanParams()
+    board_T_B = np.asarray(board_T_B, dtype=float)
+    cands = _calibration_candidates(board_T_B, standoff_m, seed, T_C_L, board_size_m, sector_deg, T_F_C, p)
     if len(cands) < n:
         raise ValueError(f"only {len(cands)} reachable poses see the board with the whole sector "
                          f"(need {n}): move the board closer or widen the stand-off range")
@@ -533,3 +638,212 @@ def calibration_tour(poses: np.ndarray, T_start: np.ndarray | None = None, speed
     if T_start is not None:
         order = order[1:] - 1
     return order
+
+
+# ---------------------------------------------------------------------------------------
+# calibration pose sequence chosen for information per second
+
+# The fast plan's candidates tilt further than calibration_poses' (40 instead of 25 deg): the
+# translation along the probe axis (about the board normal, where the plane offset absorbs it)
+# is only seen through tilts, and it is the weakest direction of the 25 deg set.
+FAST_PLAN_PARAMS = CalibrationPlanParams(tilt_deg=40.0, n_candidates=900)
+
+# What the fast calibration stops on, per axis: each below the worst axis of the 20-pose,
+# 10-revolution D-optimal set it replaces (predicted 0.10 / 0.31 / 0.55 mm and 0.024 / 0.071 /
+# 0.008 deg), so no direction is known worse than before.
+TARGET_SIGMA_TRANSLATION_M = 0.45e-3
+TARGET_SIGMA_ROTATION_DEG = 0.07
+
+
+@dataclass(frozen=True)
+class TransferModel:
+    """How long the robot takes between two calibration poses, for planning only (the gate's
+    approved motions are what runs): a trapezoid over the translation at the transfer speed
+    and acceleration, or over the tool's rotation at `rot_speed_rad_s` when that is longer, and
+    `overhead_s` a pose (arrival, settle, the wait for the LiDAR's next revolution start)."""
+
+    speed_m_s: float = 0.25
+    acc_m_s2: float = 1.2
+    rot_speed_rad_s: float = 1.0
+    rot_acc_rad_s2: float = 2.0
+    overhead_s: float = 0.25
+    revolution_s: float = 0.1  # the C1 at 10 Hz
+    # the joints (when the arm's start joints are known): the leading joint's travel to the
+    # nearest IK solution, at AcquisitionParams' joint move speed; a hop whose wrist must
+    # re-wind costs what that joint move costs, however short it is in Cartesian space
+    joint_speed_rad_s: float = 1.0
+    joint_acc_rad_s2: float = 1.2
+
+    def hop_s(self, T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
+        """Seconds from T_a (4,4) to each of T_b (n,4,4)."""
+        T_b = np.asarray(T_b, float).reshape(-1, 4, 4)
+        d = np.linalg.norm(T_b[:, :3, 3] - T_a[:3, 3], axis=1)
+        rel = np.einsum("ji,njk->nik", T_a[:3, :3], T_b[:, :3, :3])
+        ang = np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0))
+        return np.maximum(_trapezoid_s(d, self.speed_m_s, self.acc_m_s2),
+                          _trapezoid_s(ang, self.rot_speed_rad_s, self.rot_acc_rad_s2))
+
+
+def _trapezoid_s(L, v, a):
+    L = np.asarray(L, float)
+    return np.where(v * v / a >= L, 2.0 * np.sqrt(L / a), L / v + v / a)
+
+
+@dataclass(frozen=True)
+class CalibrationPlan:
+    """Calibration poses in visit order, each chosen for the most information per second of
+    robot time (`calibration_plan`). `predicted[k]` is the predicted 1-sigma after the first
+    k + 1 poses at the plan's revolutions and the sensor's nominal noise (None before the
+    extrinsic is determined); `seconds[k]` the planned cost of pose k (move + recording)."""
+
+    poses: np.ndarray
+    revolutions: int
+    predicted: list
+    seconds: np.ndarray
+    samples_per_revolution: int
+
+    def poses_needed(self, sigma_translation_m: float, sigma_rotation_deg: float) -> int | None:
+        """How many poses the plan needs for the targets at the nominal noise (None: not reached)."""
+        for k, pr in enumerate(self.predicted):
+            if pr is not None and meets_targets(pr, sigma_translation_m, sigma_rotation_deg):
+                return k + 1
+        return None
+
+
+def meets_targets(pred: dict, sigma_translation_m: float, sigma_rotation_deg: float) -> bool:
+    return bool(np.all(np.asarray(pred["sigma_translation_m"]) <= sigma_translation_m)
+                and np.all(np.asarray(pred["sigma_rotation_deg"]) <= sigma_rotation_deg))
+
+
+_INFO_SCALE = np.array([0.3] * 3 + [1.0] * 3 + [0.3, 0.3, 1.0])  # rotations as mm at 0.3 m
+
+
+def pose_information(T_B_C, board_T_B, T_C_L=NOMINAL_T_C_L, board_size_m=(0.6, 0.9), sector_deg=SECTOR_DEG,
+                     n_samples: float = 120.0, range_sigma_m: float = 0.0025) -> np.ndarray:
+    """J^T J / sigma^2 (9x9) of one pose's plane residuals for `n_samples` returns on the
+    board at range noise `range_sigma_m`: the information it adds about (T_C_L, plane)."""
+    J = _plane_jacobian(np.asarray(T_B_C, float), T_C_L, board_T_B, board_size_m, sector_deg, 60)
+    return J.T @ J * (float(n_samples) / len(J)) / range_sigma_m ** 2
+
+
+def sigma_from_information(H: np.ndarray) -> dict | None:
+    """The 1-sigma of rotation (deg) and translation (m) of T_C_L from the information H of
+    the poses so far (None while H is singular: the extrinsic is not determined yet)."""
+    Hs = H / np.outer(_INFO_SCALE, _INFO_SCALE)
+    w = np.linalg.eigvalsh(Hs)
+    if w[0] <= w[-1] * 1e-12:
+        return None
+    sig = np.sqrt(np.clip(np.diag(np.linalg.inv(H)), 0.0, None))
+    return {"sigma_rotation_deg": np.degrees(sig[0:3]), "sigma_translation_m": sig[3:6]}
+
+
+def _ik_table(poses: np.ndarray, T_F_C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every IK solution of every pose, stacked: (solutions (m,6), the pose each belongs to)."""
+    sols, owner = [], []
+    for i, T in enumerate(poses):
+        for q in kin.ik_solutions(T, T_F_C):
+            if np.all(np.isfinite(q)):
+                sols.append(q)
+                owner.append(i)
+    return np.array(sols).reshape(-1, 6), np.array(owner, int)
+
+
+def _nearest_ik(table, q: np.ndarray, n: int) -> tuple[list, np.ndarray]:
+    """For each of the n poses, its IK solution nearest q (max joint distance after 2 pi
+    unwrapping, within the joint limits) and that distance (inf: none); kin.ik_closest for all
+    poses at once."""
+    sols, owner = table
+    U = sols + 2 * np.pi * np.round((q - sols) / (2 * np.pi))
+    lim = kin.JOINT_LIMITS_RAD
+    ok = np.all((U >= lim[:, 0] - 1e-9) & (U <= lim[:, 1] + 1e-9), axis=1)
+    d = np.where(ok, np.max(np.abs(U - q), axis=1), np.inf)
+    best = np.full(n, np.inf)
+    np.minimum.at(best, owner, d)
+    out: list = [None] * n
+    for j in np.flatnonzero(np.isfinite(d) & (d == best[owner])):
+        if out[owner[j]] is None:
+            out[owner[j]] = U[j]
+    return out, best
+
+
+def _worst_ratio(H: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """max over the six extrinsic axes of (sigma / target)^2 for a stack of information
+    matrices (..., 9, 9); inf where one is singular."""
+    with np.errstate(all="ignore"):
+        try:
+            cov = np.linalg.inv(H)
+        except np.linalg.LinAlgError:
+            return np.full(H.shape[:-2], np.inf)
+    var = np.diagonal(cov, axis1=-2, axis2=-1)[..., :6]
+    r = np.max(var / target ** 2, axis=-1)
+    return np.where(np.isfinite(r) & (np.min(var, axis=-1) > 0), r, np.inf)
+
+
+def calibration_plan(board_T_B: np.ndarray = DEFAULT_LAYOUT.board_T_B, T_start: np.ndarray | None = None, *,
+                     n_max: int = 14, revolutions: int = 15, seed: int = 0, T_C_L: np.ndarray = NOMINAL_T_C_L,
+                     board_size_m=(0.6, 0.9), sector_deg=SECTOR_DEG, T_F_C: np.ndarray = NOMINAL_T_F_C,
+                     params: CalibrationPlanParams = FAST_PLAN_PARAMS, transfer: TransferModel = TransferModel(),
+                     samples_per_revolution: int = 120,
+                     target_sigma_translation_m: float = TARGET_SIGMA_TRANSLATION_M,
+                     target_sigma_rotation_deg: float = TARGET_SIGMA_ROTATION_DEG,
+                     time_weight: float = 0.5, q_start: np.ndarray | None = None) -> CalibrationPlan:
+    """Up to `n_max` calibration poses in the order they are visited, from `T_start` (where
+    the robot is), each the candidate (`calibration_poses`' generator, tilted up to
+    `params.tilt_deg`) that buys the most information per second of robot time: the transfer
+    from the previous pose (`transfer`) plus `revolutions` LiDAR revolutions. Until the
+    extrinsic is determined "information" is the gain in log det (D-optimal); from then on it
+    is the drop of the worst axis' (sigma / target)^2, the quantity the capture stops on
+    (core.calibration_schedule), so the plan aims at the weakest direction instead of
+    sharpening the strong ones. The tail of the plan is a reserve the capture only visits
+    when the measured noise is worse than the nominal. With `q_start` (the arm's joints at
+    T_start) each hop also costs the joint travel to the candidate's nearest IK solution.
+
+    `time_weight` is the exponent on the seconds (1: information per second; 0: ignore the
+    robot's time). 0.5 measured best: at 1 the plan hops to near poses that add little and
+    needs 14 poses (39 s) for the targets, at 0.5 nine (25 s), against 47 s for the 20-pose
+    set (TransferModel's estimate; the GUI measured 45 s for it). Logged in
+    benchmarks/gui_flow.py."""
+    p = params
+    board_T_B = np.asarray(board_T_B, dtype=float)
+    cands = np.array(_calibration_candidates(board_T_B, None, seed, T_C_L, board_size_m, sector_deg, T_F_C, p))
+    if len(cands) < n_max:
+        raise ValueError(f"only {len(cands)} reachable poses see the board with the whole sector "
+                         f"(need {n_max}): move the board closer or widen the stand-off range")
+    n_per_pose = samples_per_revolution * revolutions
+    infos = np.array([pose_information(T, board_T_B, T_C_L, board_size_m, sector_deg, n_per_pose, p.range_sigma_m)
+                      for T in cands])
+    S = 1.0 / np.outer(_INFO_SCALE, _INFO_SCALE)
+    target = np.r_[[np.radians(target_sigma_rotation_deg)] * 3, [target_sigma_translation_m] * 3]
+    record_s = transfer.overhead_s + revolutions * transfer.revolution_s
+    # a prior far below one pose's information: log det is defined from the first pose on
+    H = np.eye(9) * 1e-9 * float(np.median(np.trace(infos, axis1=1, axis2=2)))
+    H0 = H.copy()
+    free = np.ones(len(cands), bool)
+    prev = None if T_start is None else np.asarray(T_start, float)
+    q = None if q_start is None else np.asarray(q_start, float)
+    ik = None if q is None else _ik_table(cands, T_F_C)
+    chosen, seconds, predicted = [], [], []
+    for _ in range(n_max):
+        stack = H[None] + infos
+        now = _worst_ratio(H - H0, target) if chosen else np.inf
+        if np.isfinite(now):
+            gain = now - _worst_ratio(stack - H0[None], target)
+        else:
+            gain = np.linalg.slogdet(stack * S[None])[1] - np.linalg.slogdet(H * S)[1]
+        move = np.zeros(len(cands)) if prev is None else transfer.hop_s(prev, cands)
+        q_next = None
+        if q is not None:
+            q_next, dq = _nearest_ik(ik, q, len(cands))
+            move = np.maximum(move, _trapezoid_s(np.where(np.isfinite(dq), dq, 1e3), transfer.joint_speed_rad_s,
+                                                 transfer.joint_acc_rad_s2))
+        score = np.where(free, gain / (move + record_s) ** time_weight, -np.inf)
+        best = int(np.argmax(score))
+        chosen.append(best)
+        seconds.append(float(move[best] + record_s))
+        free[best] = False
+        H = H + infos[best]
+        prev = cands[best]
+        if q_next is not None and q_next[best] is not None:
+            q = q_next[best]
+        predicted.append(sigma_from_information(H - H0))
+    return CalibrationPlan(cands[chosen], int(revolutions), predicted, np.asarray(seconds), samples_per_revolution)
