@@ -207,7 +207,8 @@ def main(argv=None) -> int:
         result.update(template=c.pose.get("template"), fitness=c.pose.get("fitness"))
         if args.move:
             rv = w.pages["review"]
-            rv.move_button.click()
+            rv.move_button.click()  # plans first (the path is shown), then asks
+            wait(lambda: rv.confirm_box is not None or fail("review"), "the planned path")
             rv.confirm_button.click()
             wait(lambda: c.moved_to_precontact or fail("review"), "move")
             clocks["review"].close()

@@ -279,6 +279,7 @@ def estimate_and_review(sh: Shooter, live: bool) -> None:
     rv = w.pages["review"]
     if live and rv.move_button.isEnabled():
         rv.move_button.click()
+        sh.wait(lambda: rv.confirm_box is not None or not rv.busy and "review" in c.failures, 60, "the plan")
         sh.pump(0.3)
         if rv.confirm_box is not None:
             sh.shot("review-confirm", screen=True)

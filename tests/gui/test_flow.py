@@ -162,7 +162,13 @@ def test_bedside_flow_to_the_precontact_pose(window, qtbot):
     assert devices_envelope_ok(c, target_T)
     assert "p_S" in rv.pose_label.text() and "shape model fitted" in rv.pose_label.text()
     rv.move_button.click()
-    assert rv.confirm_box is not None and rv.confirm_box.isVisible()
+    # planned first: the arm's swept envelope in the view, green (approved), then the question
+    qtbot.waitUntil(lambda: rv.confirm_box is not None or "review" in c.failures, timeout=60_000)
+    assert rv.confirm_box is not None and rv.confirm_box.isVisible(), c.failures
+    assert rv.preview.approved and rv.preview.motions and v.has_layer("plan")
+    assert "plan_ok_sweep" in v.plotter.actors and "plan_bad_sweep" not in v.plotter.actors
+    # the arm is drawn at the robot's joint angles
+    assert v.has_layer("robot") and v.robot_updates > 0
     rv.confirm_button.click()
     qtbot.waitUntil(lambda: rv.progress.value() >= 10 or not rv.busy, timeout=120_000)
     assert rv.busy, (c.failures, rv.state_label.text())
@@ -178,6 +184,7 @@ def test_bedside_flow_to_the_precontact_pose(window, qtbot):
 
     assert rv.move_button.isEnabled()
     rv.move_button.click()
+    qtbot.waitUntil(lambda: rv.confirm_box is not None, timeout=60_000)
     rv.confirm_button.click()
     qtbot.waitUntil(lambda: c.moved_to_precontact or "review" in c.failures, timeout=180_000)
     assert c.moved_to_precontact, c.failures

@@ -60,6 +60,26 @@ def fk_batch(Q, T_flange_tcp: np.ndarray | None = None) -> np.ndarray:
     return out
 
 
+def joint_frames(q) -> np.ndarray:
+    """The UR5e's DH frames {0} (the base) to {6} (the flange) for joint angles q: (7,4,4) in
+    {B}. Frame k is where joint k+1 turns (about its z axis) and where link k ends; the last one
+    equals `fk(q)`. What the 3D view draws the arm from, link by link."""
+    q = np.asarray(q, dtype=float).reshape(6)
+    out = np.empty((7, 4, 4))
+    T = np.eye(4)
+    out[0] = T
+    for i in range(6):
+        ct, st = math.cos(q[i]), math.sin(q[i])
+        ca, sa = math.cos(DH_ALPHA[i]), math.sin(DH_ALPHA[i])
+        A = np.array([[ct, -st * ca, st * sa, DH_A[i] * ct],
+                      [st, ct * ca, -ct * sa, DH_A[i] * st],
+                      [0.0, sa, ca, DH_D[i]],
+                      [0.0, 0.0, 0.0, 1.0]])
+        T = T @ A
+        out[i + 1] = T
+    return out
+
+
 def within_joint_limits(q) -> bool:
     q = np.asarray(q, dtype=float)
     return bool(np.all(q >= JOINT_LIMITS_RAD[:, 0] - 1e-9) and np.all(q <= JOINT_LIMITS_RAD[:, 1] + 1e-9))

@@ -388,24 +388,19 @@ def starts_at(m: ApprovedMotion, st, tol_m: float = 1e-4, tol_rad: float = 1e-3)
                 and np.max(np.abs(np.asarray(st.q, float) - m.q_from)) <= tol_rad)
 
 
-def move_to_pose(robot: Robot, envelope: SafetyEnvelope, T_target, via_clearance_m: float = 0.10,
-                 progress: ProgressFn | None = None,
-                 stop: threading.Event | None = None, params: AcquisitionParams = AcquisitionParams(),
-                 travel_z: float | None = None) -> np.ndarray:
-    """Take the TCP to T_target (e.g. the pre-contact pose) by a path inside the envelope:
-    straight up to a safe height, across above, down to `via_clearance_m` before the target
-    along its tool axis, then in along the axis (along the skin normal for the pre-contact
-    pose). Every segment is approved by the gate before the first one moves. The safe height
-    is the higher of where the robot is and the approach point, and at least `travel_z`.
-    Returns the reached T_B_C. Raises PlanRefused (nothing moved), AcquisitionAborted (STOP)
-    or AcquisitionError (a robot fault, with its message)."""
+def plan_move_to_pose(envelope: SafetyEnvelope, T_from, q_from, T_target, via_clearance_m: float = 0.10,
+                      params: AcquisitionParams = AcquisitionParams(),
+                      travel_z: float | None = None) -> list[ApprovedMotion]:
+    """The approved motions of `move_to_pose` from T_from (joint angles q_from): straight up to
+    a safe height, across above, down to `via_clearance_m` before the target along its tool
+    axis, then in along the axis. What the 3D view shows before the operator confirms the move
+    is this plan. Raises PlanRefused (with the gate's reasons)."""
     T_target = np.asarray(T_target, float)
     verdict = envelope.check_pose(T_target)
     if not verdict.ok:
         raise PlanRefused("the target pose is outside the safety envelope: " + "; ".join(verdict.reasons),
                           verdict.reasons)
-    st = robot.state()
-    T0 = np.asarray(st.T_B_C, float)
+    T0 = np.asarray(T_from, float)
     A = T_target.copy()
     A[:3, 3] -= via_clearance_m * T_target[:3, 2]
     z = max(T0[2, 3], A[2, 3], -np.inf if travel_z is None else float(travel_z))
@@ -413,9 +408,22 @@ def move_to_pose(robot: Robot, envelope: SafetyEnvelope, T_target, via_clearance
     up[2, 3] = z
     across[2, 3] = z
     try:
-        motions = _chain(envelope, T0, st.q, [up, across, A, T_target], params, allow_joint=(1,))
+        return _chain(envelope, T0, q_from, [up, across, A, T_target], params, allow_joint=(1,))
     except SafetyViolation as exc:
         raise PlanRefused(f"the safety gate refuses the path to the target: {exc}", exc.reasons) from None
+
+
+def move_to_pose(robot: Robot, envelope: SafetyEnvelope, T_target, via_clearance_m: float = 0.10,
+                 progress: ProgressFn | None = None,
+                 stop: threading.Event | None = None, params: AcquisitionParams = AcquisitionParams(),
+                 travel_z: float | None = None) -> np.ndarray:
+    """Take the TCP to T_target (e.g. the pre-contact pose) by a path inside the envelope
+    (`plan_move_to_pose`). Every segment is approved by the gate before the first one moves.
+    The safe height is the higher of where the robot is and the approach point, and at least
+    `travel_z`. Returns the reached T_B_C. Raises PlanRefused (nothing moved),
+    AcquisitionAborted (STOP) or AcquisitionError (a robot fault, with its message)."""
+    st = robot.state()
+    motions = plan_move_to_pose(envelope, st.T_B_C, st.q, T_target, via_clearance_m, params, travel_z)
     total = sum(planned_duration(m) for m in motions) or 1.0
     done = 0.0
     with stopping_on_failure(robot, "the move to the target"):

@@ -141,6 +141,7 @@ class MainWindow(QMainWindow):
         c.message.connect(self.show_message)
         c.status.connect(self.status_area.update_status)
         c.status.connect(self._on_status)
+        c.robot_pose.connect(self._on_robot_pose)
         c.stop_requested.connect(self.stop_requested)
         c.session_changed.connect(self._on_session_changed)
         c.cloud_changed.connect(self._on_cloud_changed)
@@ -221,7 +222,7 @@ class MainWindow(QMainWindow):
         if v is None:
             return
         pts = self.controller.raw_points
-        for layer in ("preprocessed", "aligned_template", "probe", "live"):
+        for layer in ("preprocessed", "aligned_template", "probe", "live", "plan"):
             v.clear_layer(layer)
         if pts is None:
             v.clear_layer("raw")
@@ -236,7 +237,7 @@ class MainWindow(QMainWindow):
             self.status_area.lidar_health = None
             self.status_area.show_disconnected()
             if self.viewport is not None:
-                for layer in ("tcp", "scan_plane", "paths"):
+                for layer in ("tcp", "scan_plane", "paths", "robot", "plan"):
                     self.viewport.clear_layer(layer)
         else:
             self.status_area.lidar_health = d.lidar_health.status_name
@@ -252,6 +253,18 @@ class MainWindow(QMainWindow):
         # before a calibration the scan fan is drawn with the CAD mount (core.planning)
         T_C_L = np.asarray(cal.T_C_L) if cal is not None else NOMINAL_T_C_L
         v.show_tcp(T, T_C_L)
+        if snap.robot.q is not None:
+            v.show_robot(snap.robot.q)
+
+    @Slot(object)
+    def _on_robot_pose(self, pose) -> None:
+        """The arm and the TCP frame at the pose rate (20 Hz while it moves)."""
+        v = self.viewport
+        if v is None:
+            return
+        cal = self.controller.calibration
+        v.show_tcp(pose.T_B_C, np.asarray(cal.T_C_L) if cal is not None else NOMINAL_T_C_L)
+        v.show_robot(pose.q)
 
     # --- sessions ------------------------------------------------------------------------
     @Slot()
@@ -260,7 +273,7 @@ class MainWindow(QMainWindow):
         if self.viewport is not None:
             # what the previous examination drew does not belong to this one
             for layer in ("paths", "live", "calibration_lines", "marker", "preprocessed", "aligned_template",
-                          "probe"):
+                          "probe", "plan"):
                 self.viewport.clear_layer(layer)
             cap, cal = self.controller.calibration_capture, self.controller.calibration
             if cap is not None and cal is not None:

@@ -35,6 +35,7 @@ class SessionController(QObject, Examination):
     marker_changed = Signal()
     devices_changed = Signal()
     status = Signal(object)  # DeviceStatus snapshots (from the DeviceMonitor)
+    robot_pose = Signal(object)  # RobotPose at 20 Hz while the arm moves (the 3D view's robot)
     message = Signal(str)  # status-bar text
     error = Signal(str, str)  # title, one-line message: the window shows a dialog + banner
     stop_requested = Signal()
@@ -95,6 +96,7 @@ class SessionController(QObject, Examination):
             # The monitor only reads state, which never waits behind a command (SerializedRobot).
             self.monitor = DeviceMonitor(devices.lidar, devices.robot, parent=self)
             self.monitor.status.connect(self._on_status)
+            self.monitor.pose.connect(self._on_pose)
         self.devices_changed.emit()
         self.changed.emit()
 
@@ -102,6 +104,11 @@ class SessionController(QObject, Examination):
     def _on_status(self, snapshot: DeviceStatus) -> None:
         if self.devices is not None:  # else a snapshot still queued from a monitor just stopped
             self.show_status(snapshot)
+
+    @Slot(object)
+    def _on_pose(self, pose) -> None:
+        if self.devices is not None:
+            self.robot_pose.emit(pose)
 
     def show_status(self, snapshot: DeviceStatus) -> None:
         """Pass a snapshot on; a fault is reported once when it appears (not at every poll),

@@ -34,6 +34,7 @@ from PySide6.QtWidgets import QVBoxLayout, QWidget
 
 from echogui.core.geometry import SECTOR_DEG
 from echogui.drawing import meshes
+from echogui.drawing import robot as robot_drawing
 from echogui.drawing.meshes import COLOURS, Glyph
 from echogui.drawing.points import StreamSample, decimate
 from echogui.gui.vtk_view import LiveCloud, RenderThread, ViewPlotter
@@ -90,6 +91,9 @@ class Viewport(QWidget):
         self._live_pending = False
         self._live_cloud: LiveCloud | None = None
         self._pending_place: dict[str, np.ndarray] = {}  # layer -> pose for the next frame
+        self._pending_actor_place: dict[str, np.ndarray] = {}  # actor -> pose for the next frame
+        self._robot_q = None  # joint angles last given to show_robot
+        self.robot_updates = 0  # joint states written into the scene (benchmarks)
         self._tcp_last = None  # (T_B_C, T_C_L) last drawn by show_tcp
         self._fan_key = None
         self._pick_layer: str | None = None
@@ -198,6 +202,13 @@ class Viewport(QWidget):
         for layer, T in self._pending_place.items():
             self._set_user_matrix(layer, T)
         self._pending_place.clear()
+        if self._pending_actor_place:
+            self.robot_updates += 1
+            for name, T in self._pending_actor_place.items():
+                actor = self.plotter.actors.get(name)
+                if actor is not None:
+                    actor.SetUserMatrix(_vtk_matrix(T))
+            self._pending_actor_place.clear()
         self.plotter.interactor.apply_resize()
 
     def close_viewport(self) -> None:
@@ -243,7 +254,10 @@ class Viewport(QWidget):
             self._live_pending = False
             self._live_cloud = None
         self._pending_place.pop(layer, None)
+        if layer == "robot":
+            self._robot_q = None
         for name in self._layers.pop(layer, []):
+            self._pending_actor_place.pop(name, None)
             self.plotter.remove_actor(name, render=False)
         self.request_render()
 
@@ -374,16 +388,53 @@ class Viewport(QWidget):
         self.request_render()
 
     def _set_user_matrix(self, layer: str, T: np.ndarray) -> None:
-        import vtkmodules.vtkCommonMath as cm
-
-        m = cm.vtkMatrix4x4()
-        for r in range(4):
-            for c in range(4):
-                m.SetElement(r, c, float(T[r, c]))
+        m = _vtk_matrix(T)
         for name in self._layers.get(layer, []):
             actor = self.plotter.actors.get(name)
             if actor is not None:
                 actor.SetUserMatrix(m)
+
+    # --- the robot ---------------------------------------------------------------------
+    def show_robot(self, q, tcp_offset_m: float | None = None) -> None:
+        """The UR5e at joint angles q (rad). Called at the robot pose rate (20 Hz) while
+        connected: the parts' meshes are built once (`drawing.robot.arm_parts`) and then only
+        moved, by their user matrices, written at the next frame hand-off (no waiting for a frame
+        being drawn, no VTK call here); an unchanged q costs nothing."""
+        q = np.asarray(q, float).reshape(6)
+        if self._closed or not np.all(np.isfinite(q)):
+            return
+        if self._robot_q is not None and np.array_equal(self._robot_q, q) and self.has_layer("robot"):
+            return
+        offset = robot_drawing.kin.DEFAULT_TCP_OFFSET_M if tcp_offset_m is None else float(tcp_offset_m)
+        if not self.has_layer("robot"):
+            self._build_robot(offset)
+        self._robot_q = q.copy()
+        poses = robot_drawing.part_poses(q, offset)
+        for i, T in enumerate(poses):
+            self._pending_actor_place[f"robot_{i}"] = T
+        self.request_render()
+
+    @_scene
+    def _build_robot(self, tcp_offset_m: float) -> None:
+        for i, part in enumerate(robot_drawing.arm_parts(tcp_offset_m)):
+            # lit (a headlight): a solid without shading cannot be read as one
+            self._add("robot", part.mesh, name_suffix=f"_{i}", color=part.colour, pickable=False, lighting=True,
+                      smooth_shading=False)
+        self._ensure_headlight()
+
+    def _ensure_headlight(self) -> None:
+        if getattr(self, "_headlight", None) is None:
+            light = pv.Light(light_type="headlight", intensity=0.9)
+            self.plotter.add_light(light)
+            self._headlight = light
+
+    @_scene
+    def show_motion_plan(self, motions: list, reasons: tuple[str, ...] = ()) -> None:
+        """A plan before it moves: the arm's swept envelope, green where the gate approved a
+        motion and red where it refused it (`drawing.robot.PlannedMotion`s)."""
+        self.clear_layer("plan")
+        if motions:
+            self._add_glyphs("plan", robot_drawing.swept_envelope(list(motions)))
 
     # --- live points ------------------------------------------------------------------
     def clear_live_points(self) -> None:
@@ -495,3 +546,13 @@ class Viewport(QWidget):
         self._press_pos = None
         if abs(x1 - x0) + abs(y1 - y0) <= 3:
             self.pick_at_display(x1, y1)
+
+
+def _vtk_matrix(T: np.ndarray):
+    import vtkmodules.vtkCommonMath as cm
+
+    m = cm.vtkMatrix4x4()
+    for r in range(4):
+        for c in range(4):
+            m.SetElement(r, c, float(T[r, c]))
+    return m

@@ -16,12 +16,14 @@ import traceback
 import weakref
 from functools import partial
 from typing import Any, Callable
-from PySide6.QtCore import QObject, QThread, QTimer, Signal, Slot
+
+import numpy as np
+from PySide6.QtCore import QObject, Qt, QThread, QTimer, Signal, Slot
 
 from echogui.devices.interfaces import Lidar, Robot
 from echogui.workflow.child_process import ChildFailed, one_line, run_in_child
 from echogui.workflow.control import Stopped, Throttled
-from echogui.workflow.status import DeviceStatus, read_status
+from echogui.workflow.status import DeviceStatus, read_robot_pose, read_status
 
 log = logging.getLogger(__name__)
 
@@ -229,19 +231,27 @@ class TaskRunner(QObject):
 
 class _MonitorWorker(QObject):
     status = Signal(object)
+    pose = Signal(object)
 
-    def __init__(self, lidar: Lidar, robot: Robot, period_ms: int):
+    def __init__(self, lidar: Lidar, robot: Robot, period_ms: int, pose_period_ms: int):
         super().__init__()
-        self._lidar, self._robot, self._period = lidar, robot, period_ms
+        self._lidar, self._robot, self._period, self._pose_period = lidar, robot, period_ms, pose_period_ms
         self._timer: QTimer | None = None
+        self._pose_timer: QTimer | None = None
+        self._last_pose = None
 
     @Slot()
     def start(self) -> None:
-        # The timer is created here so it belongs to the worker's thread.
+        # The timers are created here so they belong to the worker's thread.
         self._timer = QTimer(self)
         self._timer.setInterval(self._period)
         self._timer.timeout.connect(self.poll)
         self._timer.start()
+        self._pose_timer = QTimer(self)
+        self._pose_timer.setTimerType(Qt.PreciseTimer)
+        self._pose_timer.setInterval(self._pose_period)
+        self._pose_timer.timeout.connect(self.poll_pose)
+        self._pose_timer.start()
         self.poll()
 
     @Slot()
@@ -249,28 +259,42 @@ class _MonitorWorker(QObject):
         self.status.emit(read_status(self._lidar, self._robot))
 
     @Slot()
+    def poll_pose(self) -> None:
+        # only a new sample is sent: a robot at rest costs the GUI thread nothing
+        p = read_robot_pose(self._robot)
+        if p is None or (self._last_pose is not None and np.array_equal(p.q, self._last_pose.q)):
+            return
+        self._last_pose = p
+        self.pose.emit(p)
+
+    @Slot()
     def shutdown(self) -> None:
-        if self._timer is not None:
-            self._timer.stop()
-            self._timer.deleteLater()
-            self._timer = None
+        for t in (self._timer, self._pose_timer):
+            if t is not None:
+                t.stop()
+                t.deleteLater()
+        self._timer = self._pose_timer = None
         self.thread().quit()
 
 
 class DeviceMonitor(QObject):
-    """Polls LiDAR health/rate and robot mode/safety mode/TCP pose on its own QThread."""
+    """Polls LiDAR health/rate and robot mode/safety mode/TCP pose on its own QThread (`status`,
+    5 Hz), and the arm's pose for the 3D view (`pose`: a `RobotPose` at 20 Hz while it moves)."""
 
     status = Signal(object)
+    pose = Signal(object)
     _shutdown = Signal()
 
-    def __init__(self, lidar: Lidar, robot: Robot, period_ms: int = 200, parent: QObject | None = None):
+    def __init__(self, lidar: Lidar, robot: Robot, period_ms: int = 200, pose_period_ms: int = 50,
+                 parent: QObject | None = None):
         super().__init__(parent)
         self._thread = QThread()
         self._thread.setObjectName("device-monitor")
-        self._worker = _MonitorWorker(lidar, robot, period_ms)
+        self._worker = _MonitorWorker(lidar, robot, period_ms, pose_period_ms)
         self._worker.moveToThread(self._thread)
         self._thread.started.connect(self._worker.start)
         self._worker.status.connect(self._on_status)
+        self._worker.pose.connect(self._on_pose)
         self._shutdown.connect(self._worker.shutdown)
         _THREADS.add(self._thread)
         self._thread.start()
@@ -278,6 +302,10 @@ class DeviceMonitor(QObject):
     @Slot(object)
     def _on_status(self, status: DeviceStatus) -> None:
         self.status.emit(status)
+
+    @Slot(object)
+    def _on_pose(self, pose) -> None:
+        self.pose.emit(pose)
 
     def stop(self, timeout_ms: int = 5000) -> None:
         if self._thread is None:

@@ -30,6 +30,16 @@ class RobotStatus:
     T_B_C: np.ndarray | None = None
     fault: str = ""  # the driver's active fault, in one line
     error: str = ""  # why it is not connected
+    q: np.ndarray | None = None  # joint angles (rad)
+
+
+@dataclass(frozen=True)
+class RobotPose:
+    """The arm's state for drawing it, read more often than the rest of the status (20 Hz)."""
+
+    t: float  # host monotonic s of the robot's sample
+    T_B_C: np.ndarray
+    q: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -75,9 +85,20 @@ def read_robot_status(robot: Robot) -> RobotStatus:
         fault = robot.fault()
         return RobotStatus(s.connected, s.robot_mode_name, s.safety_mode_name, s.protective_stopped,
                            s.emergency_stopped, np.array(s.T_B_C, dtype=float),
-                           "" if fault is None else one_line(fault), "" if s.connected else "robot connection lost")
+                           "" if fault is None else one_line(fault), "" if s.connected else "robot connection lost",
+                           np.array(s.q, dtype=float))
     except Exception as exc:
         return RobotStatus(False, error=one_line(exc))
+
+
+def read_robot_pose(robot: Robot) -> RobotPose | None:
+    """The robot's latest TCP pose and joint angles (a state read: no command, no lock), or None
+    when it gives none (the status says why)."""
+    try:
+        s = robot.state()
+        return RobotPose(float(s.t_host), np.array(s.T_B_C, dtype=float), np.array(s.q, dtype=float))
+    except Exception:
+        return None
 
 
 def read_status(lidar: Lidar | None, robot: Robot | None) -> DeviceStatus:

@@ -9,6 +9,7 @@ from PySide6.QtWidgets import QHBoxLayout, QMessageBox, QProgressBar, QPushButto
 from echogui.gui.pages.base import Page, wrapped_label
 from echogui.gui.workers import Step
 from echogui.workflow.move import move_to_pose, precontact_pose
+from echogui.workflow.preview import MotionPreview, preview_move
 from echogui.workflow.report import pose_rows
 
 
@@ -50,6 +51,9 @@ class ReviewPage(Page):
         self.layout_.addWidget(self.state_label)
         self.layout_.addStretch(1)
         self.confirm_box: QMessageBox | None = None
+        self.preview: MotionPreview | None = None  # the plan shown before the last confirmation
+        self._plan_runner = self.runner("plan", finished=self._on_planned, failed=self._on_plan_failed,
+                                        done=self._refresh)
         self._runner = self.runner("move",
                                    progress=self._on_progress, finished=self._on_finished, failed=self._on_failed,
                                    cancelled=self._on_cancelled, done=self._refresh)
@@ -93,16 +97,42 @@ class ReviewPage(Page):
 
     @Slot()
     def ask_move(self) -> None:
-        """A deliberate confirmation: the default button is Cancel, the target is spelled out."""
+        """Plan first and show it (the arm's swept envelope, coloured by the gate's verdict), then
+        a deliberate confirmation: the default button is Cancel, the target is spelled out."""
         T = self.target()
-        if T is None or not self.controller.connected or self.busy:
+        c = self.controller
+        if T is None or not c.connected or self.busy:
             return
+        self.state_label.setText("Planning the path…")
+        self._plan_runner.start(Step(preview_move, c.devices, T, surface_points=c.surface_points(),
+                                     params=c.settings.acquisition_params()))
+        self._refresh()
+
+    @Slot(object)
+    def _on_planned(self, preview: MotionPreview) -> None:
+        self.preview = preview
+        if self.viewport is not None:
+            self.viewport.show_motion_plan(preview.paths)
+            self.viewport.set_visible("plan", True)
+        if not preview.approved:
+            why = "; ".join(preview.reasons) or "no path inside the safety envelope"
+            self.state_label.setText("The safety gate refuses the path (red in the 3D view).")
+            self.controller.error.emit("Motion refused", why)
+            return
+        T = self.target()
         q = 1000.0 * T[:3, 3]
+        self.state_label.setText(f"Planned: {len(preview.motions)} segments, about {preview.duration_s:.0f} s, "
+                                 "approved by the safety gate (green in the 3D view).")
         self.confirm_box, self.confirm_button = self.ask(
             QMessageBox.Warning, "Move the robot?",
             f"The robot will move to the pre-contact pose\nx {q[0]:.1f}  y {q[1]:.1f}  z {q[2]:.1f} mm\n"
-            f"at {self.controller.settings.move_speed_mm_s:.0f} mm/s.\n\n"
+            f"at {self.controller.settings.move_speed_mm_s:.0f} mm/s, by the path shown in green "
+            f"({len(preview.motions)} segments, about {preview.duration_s:.0f} s).\n\n"
             "Is the patient ready and the path clear? STOP (Esc / Space) halts the robot.", "Move now", self._answered)
+
+    @Slot(str)
+    def _on_plan_failed(self, message: str) -> None:
+        self.report_failure("Planning failed", message, self.state_label, "Planning failed")
 
     def _answered(self, confirmed: bool) -> None:
         self.confirm_box = None
@@ -129,6 +159,8 @@ class ReviewPage(Page):
 
     @Slot(object)
     def _on_finished(self, arrived) -> None:
+        if self.viewport is not None:
+            self.viewport.clear_layer("plan")
         if arrived:
             self.state_label.setText("At the pre-contact pose. Take over by teleoperation.")
             self.controller.set_moved(True)

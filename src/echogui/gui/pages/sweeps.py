@@ -7,6 +7,7 @@ from PySide6.QtCore import Slot
 from PySide6.QtWidgets import QHBoxLayout, QProgressBar, QPushButton
 
 from echogui.gui.workers import Step
+from echogui.workflow.preview import preview_sweeps
 from echogui.workflow.sweeps import PlannedSweeps, SweepRun, plan_sweeps, run_sweeps
 from echogui.gui.pages.base import Page, ThrottledText, wrapped_label
 
@@ -111,6 +112,8 @@ class SweepsPage(Page):
             ends = [(np.asarray(p.T_start)[:3, 3], np.asarray(p.T_end)[:3, 3], ok)
                     for p, (ok, _) in zip(plan.paths, plan.verdicts)]
             self.viewport.show_paths(ends)
+            # the arm's swept envelope over each sweep, coloured by the gate's verdict
+            self.viewport.show_motion_plan(preview_sweeps(self.controller.devices, plan).paths)
             # the chest under the paths is where the live points will appear
             pts = np.vstack([np.vstack([a, b]) for a, b, _ in ends])
             self.viewport.focus_on(np.vstack([pts, pts - [0.0, 0.0, 0.15]]), radius_m=0.45)

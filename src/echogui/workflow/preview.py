@@ -1,0 +1,89 @@
+"""A motion before it moves: the joint paths of what is planned, each with the gate's verdict,
+for the 3D view to draw as the arm's swept envelope (`drawing.robot.swept_envelope`) while the
+operator decides. Approved motions carry the joint path the gate checked (`q_path`); a
+refused one is drawn along its straight TCP line, as far as the arm reaches it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from echogui.core import kinematics as kin
+from echogui.core.trajectory import LinearPath
+from echogui.devices import motion
+from echogui.devices.acquisition import AcquisitionParams, PlanRefused
+from echogui.devices.safety import ApprovedMotion
+from echogui.workflow.connect import DeviceSet
+from echogui.workflow.move import approach_envelope
+
+
+@dataclass(frozen=True)
+class PlannedPath:
+    q_path: np.ndarray  # (n,6) joint angles along the motion
+    approved: bool
+    label: str = ""
+
+
+@dataclass
+class MotionPreview:
+    paths: list[PlannedPath]
+    approved: bool  # every motion approved: the plan may run
+    reasons: list[str] = field(default_factory=list)  # the gate's, when it refused
+    motions: list[ApprovedMotion] = field(default_factory=list)
+
+    @property
+    def duration_s(self) -> float:
+        return float(sum(motion.planned_duration(m) for m in self.motions))
+
+
+def approved_paths(motions: list[ApprovedMotion], label: str = "") -> list[PlannedPath]:
+    return [PlannedPath(np.asarray(m.q_path, float), True, label) for m in motions]
+
+
+def refused_path(T_from, T_to, q_from, label: str = "", n: int = 24,
+                 tcp_offset_m: float = kin.DEFAULT_TCP_OFFSET_M) -> PlannedPath:
+    """A straight TCP line the gate refused, as joint angles tracking the IK branch from q_from
+    (as the controller would), up to where the line leaves the reachable workspace."""
+    T_ft = kin.tcp_transform(tcp_offset_m)
+    path = LinearPath(np.asarray(T_from, float), np.asarray(T_to, float))
+    q = np.asarray(q_from, float)
+    out = [q]
+    for T in path.poses(np.linspace(0.0, 1.0, n))[1:]:
+        q = kin.ik_closest(T, q, T_ft)
+        if q is None:
+            break
+        out.append(q)
+    return PlannedPath(np.asarray(out), False, label)
+
+
+def preview_move(devices: DeviceSet, T_target: np.ndarray, *, surface_points: np.ndarray | None = None,
+                 params: AcquisitionParams = AcquisitionParams()) -> MotionPreview:
+    """What `workflow.move.move_to_pose` would do from where the robot is now: the same plan
+    (`devices.motion.plan_move_to_pose`, with the scanned surface as the obstacle), or the
+    straight line to the target in red with the gate's reasons."""
+    st = devices.robot.state()
+    envelope = approach_envelope(devices.envelope, surface_points)
+    try:
+        motions = motion.plan_move_to_pose(envelope, st.T_B_C, st.q, np.asarray(T_target, float), params=params)
+    except PlanRefused as exc:
+        reasons = list(exc.reasons) or [str(exc)]
+        return MotionPreview([refused_path(st.T_B_C, T_target, st.q, "to the target")], False, reasons)
+    return MotionPreview(approved_paths(motions, "to the target"), True, [], list(motions))
+
+
+def preview_sweeps(devices: DeviceSet, planned) -> MotionPreview:
+    """The planned sweeps (`workflow.sweeps.PlannedSweeps`) with their verdicts; a refused
+    sweep is drawn from its start pose along its line, on the IK branch nearest home."""
+    paths, reasons, motions = [], [], []
+    for i, (p, (ok, why), m) in enumerate(zip(planned.paths, planned.verdicts, planned.approved)):
+        label = f"sweep {i + 1}"
+        if ok and m is not None:
+            paths += approved_paths([m], label)
+            motions.append(m)
+            continue
+        reasons += [f"{label}: {r}" for r in why]
+        q0 = kin.ik_nearest_home(p.T_start, kin.tcp_transform(devices.envelope.config.tcp_offset_m))
+        if q0 is not None:
+            paths.append(refused_path(p.T_start, p.T_end, q0, label))
+    return MotionPreview(paths, bool(planned.all_approved), reasons, motions)
