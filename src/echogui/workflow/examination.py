@@ -71,6 +71,7 @@ class Examination:
         self.estimate_result: EstimateResult | None = None
         self.marker: np.ndarray | None = None
         self.marker_skipped = False
+        self.estimate_axes = ("+y", "+z")  # (head, anterior) of the last estimate: a manual pose uses them
         self.moved_to_precontact = False
         self.failures.clear()
 
@@ -111,6 +112,9 @@ class Examination:
         self.raw_cloud = loaded.get("raw_cloud")
         self.pose = loaded.get("pose")
         self.marker = loaded.get("marker")
+        used = s.entry("pose").get("params") or {}
+        if "head_axis" in used or "anterior_axis" in used:
+            self.estimate_axes = (used.get("head_axis", "+y"), used.get("anterior_axis", "+z"))
         self._attach_log(s.log_file)
         log.info("session opened offline: %s (%d problems)", s.path, len(problems))
         self._changed(*ASPECTS)
@@ -185,10 +189,23 @@ class Examination:
         self.pose = None if result is None else dict(result.pose)
         self.moved_to_precontact = False
         self.failures.pop("estimate", None)
+        if params:
+            self.estimate_axes = (params.get("head_axis", "+y"), params.get("anterior_axis", "+z"))
         if result is not None:
             self.save("pose", lambda s: s.save_pose(self.pose, params=params))
             pts = self.clean_points = np.asarray(result.preprocess.points, dtype=float)
             self.save("clean cloud", lambda s: s.save_clean_cloud(pts))
+        self._changed("pose")
+
+    def set_manual_pose(self, pose: dict) -> None:
+        """The operator's target (`workflow.manual.manual_pose`) replaces the pose; the estimate
+        and its stages stay viewable."""
+        self.pose = dict(pose)
+        self.moved_to_precontact = False
+        self.failures.pop("estimate", None)
+        self.save("pose", lambda s: s.save_pose(self.pose, params={"method": "manual"}))
+        mm = np.round(1000 * np.asarray(pose["probe_point_m"], float), 1).tolist()
+        self.save("event", lambda s: s.log_event("target picked by hand", probe_point_mm=mm))
         self._changed("pose")
 
     def set_moved(self, moved: bool) -> None:

@@ -50,6 +50,16 @@ def method_text(pose: dict) -> str:
     shape model moved it (and if not, why). Empty for methods without atlases."""
     info = pose.get("registration_info") or {}
     method = pose.get("method") or ""
+    if method == "manual":
+        m = pose.get("manual") or {}
+        text = "Method manual: target picked by the operator on the scan"
+        if "pick_to_scan_m" in m:
+            text += f" (nearest scan point {number(1000 * m['pick_to_scan_m'], 1)} mm from the click)"
+        prev = pose.get("replaced_estimate")
+        if isinstance(prev, dict) and prev.get("method"):
+            state = "converged" if prev.get("converged") else f"not converged: {prev.get('reason') or '?'}"
+            text += f"; replaces the {prev['method']} estimate ({state})"
+        return text
     if not isinstance(info, dict) or "best_atlas" not in info:
         return f"Method {method}" if method else ""
     text = f"Method {method}: best atlas {info['best_atlas']}"
@@ -73,6 +83,7 @@ def pose_rows(pose: dict, T_pre: np.ndarray | None) -> list[tuple[str, str]]:
     tilt = np.rad2deg(np.arccos(np.clip(n[2] / (np.linalg.norm(n) or 1), -1, 1)))
     rows = [
         ("p_S (probe point)", f"x {p[0]:.1f}  y {p[1]:.1f}  z {p[2]:.1f} mm"),
+        ("p_S uncertainty", uncertainty_text(pose)),
         ("n_S (outward normal)", f"({n[0]:.3f}, {n[1]:.3f}, {n[2]:.3f}) — {tilt:.1f}° from +z_B"),
         ("probe orientation", f"rotvec ({rv[0]:.1f}, {rv[1]:.1f}, {rv[2]:.1f})°; roll/pitch/yaw "
                               f"({rpy[0]:.1f}, {rpy[1]:.1f}, {rpy[2]:.1f})°"),
@@ -83,6 +94,18 @@ def pose_rows(pose: dict, T_pre: np.ndarray | None) -> list[tuple[str, str]]:
     how = method_text(pose)
     if how:
         rows.append(("method", how.removeprefix("Method ")))
-    rows.append(("template / scale / fitness",
-                 f"{pose.get('template')} / {number(pose.get('scale'), 2)} / {number(pose.get('fitness'), 3)}"))
+    if pose.get("template") is not None or pose.get("method") != "manual":
+        rows.append(("template / scale / fitness",
+                     f"{pose.get('template')} / {number(pose.get('scale'), 2)} / {number(pose.get('fitness'), 3)}"))
     return rows
+
+
+def uncertainty_text(pose: dict) -> str:
+    """The predicted 1-sigma error of p_S along the skin (POSE.json `uncertainty_m`), in mm, or
+    'not available' (an older estimate, or a target picked by hand)."""
+    u = pose.get("uncertainty_m")
+    try:
+        u = float(u)
+    except (TypeError, ValueError):
+        return "not available"
+    return f"{1000 * u:.1f} mm (1 sigma, along the skin)" if np.isfinite(u) else "not available"

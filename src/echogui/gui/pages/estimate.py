@@ -19,8 +19,10 @@ from PySide6.QtWidgets import (
 )
 
 from echogui.gui.pages.base import Page, wrapped_label
+from echogui.gui.pages.manual_pick import ManualPick
 from echogui.gui.workers import Step
 from echogui.workflow.estimate import estimate_params, run_estimate
+from echogui.workflow.manual import is_manual
 from echogui.workflow.report import method_text, number
 
 AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
@@ -78,6 +80,8 @@ class EstimatePage(Page):
             lay.addWidget(cb)
             self.toggles[key] = cb
         self.layout_.addWidget(box)
+        self.manual = ManualPick(controller, viewport)
+        self.layout_.addWidget(self.manual)
         self.layout_.addStretch(1)
         self._stage_rows: dict[str, tuple[QLabel, QProgressBar]] = {}
         self._runner = self.runner("estimate",
@@ -100,6 +104,9 @@ class EstimatePage(Page):
         self.run_button.setEnabled(has_cloud and not self.busy)
         self.run_button.setText("Reprocess" if self.controller.pose is not None else "Run estimate")
         self.cancel_button.setEnabled(self.busy)
+
+    def on_leave(self) -> None:
+        self.manual.stop_picking()
 
     def on_enter(self) -> None:
         self._refresh()
@@ -181,10 +188,13 @@ class EstimatePage(Page):
             self.results.setText("")
             return
         r = self.controller.estimate_result
-        rmse_mm = number(1000 * pose.get("inlier_rmse_m", np.nan), 2)
-        lines = [f"<b>Template {pose.get('template')}</b>, scale {number(pose.get('scale'), 2)}, "
-                 f"fitness {number(pose.get('fitness'), 3)}, inlier RMSE {rmse_mm} mm, "
-                 f"converged {pose.get('converged')}, total {number(pose.get('elapsed_s'), 2)} s"]
+        rmse_mm = number(1000 * (pose.get("inlier_rmse_m") or np.nan), 2)
+        if is_manual(pose):
+            lines = ["<b>Manual pose</b> (the target picked by hand)"]
+        else:
+            lines = [f"<b>Template {pose.get('template')}</b>, scale {number(pose.get('scale'), 2)}, "
+                     f"fitness {number(pose.get('fitness'), 3)}, inlier RMSE {rmse_mm} mm, "
+                     f"converged {pose.get('converged')}, total {number(pose.get('elapsed_s'), 2)} s"]
         how = method_text(pose)
         if how:
             lines.append(how)

@@ -7,6 +7,7 @@ from PySide6.QtCore import Signal, Slot
 from PySide6.QtWidgets import QHBoxLayout, QMessageBox, QProgressBar, QPushButton
 
 from echogui.gui.pages.base import Page, wrapped_label
+from echogui.gui.pages.manual_pick import ManualPick
 from echogui.gui.workers import Step
 from echogui.workflow.move import move_to_pose, precontact_pose
 from echogui.workflow.preview import MotionPreview, preview_move
@@ -49,6 +50,8 @@ class ReviewPage(Page):
         self.state_label.setWordWrap(True)
         self.layout_.addWidget(self.progress)
         self.layout_.addWidget(self.state_label)
+        self.manual = ManualPick(controller, viewport)
+        self.layout_.addWidget(self.manual)
         self.layout_.addStretch(1)
         self.confirm_box: QMessageBox | None = None
         self.preview: MotionPreview | None = None  # the plan shown before the last confirmation
@@ -84,6 +87,9 @@ class ReviewPage(Page):
         self.export_button.setEnabled(c.session is not None)
         if pose is not None and not c.connected:
             self.state_label.setText("Offline: no robot connected, the pose can be viewed and exported.")
+
+    def on_leave(self) -> None:
+        self.manual.stop_picking()
 
     def on_enter(self) -> None:
         self._refresh()
