@@ -15,6 +15,7 @@ SRC = REPO / "src" / "echogui"
 FORBIDDEN_STDLIB = {
     "core": ("socket", "serial", "select", "selectors"),
     "workflow": ("socket", "select", "selectors"),
+    "report": ("socket", "select", "selectors"),
 }
 
 

@@ -51,3 +51,17 @@ def test_exam_on_the_simulated_world_writes_a_session_the_app_opens(window, qtbo
         assert wz.state(step) == StepState.DONE, step
     assert wz.current_step == "review" and "p_S" in window.pages["review"].pose_label.text()
     assert window.viewport.has_layer("raw") and window.viewport.has_layer("probe")
+
+    # its examination report, made headless (no display: the 3D snapshot by EGL)
+    pdf = tmp_path / "REPORT.pdf"
+    r = subprocess.run([sys.executable, "-m", "echogui", "session", "report", str(out), "-o", str(pdf)], env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and r.stdout.strip() == str(pdf), r.stderr[-3000:]
+    assert "Traceback" not in r.stderr and "WARN" not in r.stderr, r.stderr[-2000:]
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "report"))
+    from pdf_pages import near_colour, pages, region
+
+    (t1, p1), (t2, _p2) = pages(pdf)
+    assert "echogui exam (headless), simulated devices" in t1 and "converged" in t1
+    assert "at the pre-contact pose" in t2 and "step: calibrate" in t2 and "step: sweeps" in t2
+    assert near_colour(region(p1, 0.05, 0.95, 0.45, 0.95), "#5c7cfa", 45).sum() > 500  # the scan, rendered

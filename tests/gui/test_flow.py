@@ -83,7 +83,7 @@ def _start_and_wait_mid_sweep(window, qtbot):
     return sw
 
 
-def test_bedside_flow_to_the_precontact_pose(window, qtbot):
+def test_bedside_flow_to_the_precontact_pose(window, qtbot, tmp_path):
     c, wz, v = window.controller, window.wizard, window.viewport
     window.settings.evaluation_mode = True
     _fast(window)
@@ -195,6 +195,21 @@ def test_bedside_flow_to_the_precontact_pose(window, qtbot):
     events = json.loads((c.session.path / "session.json").read_text()).get("events", [])
     assert any("pre-contact" in e["message"] for e in events), events
     assert "STOP pressed" in c.session.log_file.read_text()
+
+    # File -> Export report: the live session's examination report
+    pdf = tmp_path / "live-report.pdf"
+    window.export_report(pdf)
+    qtbot.waitUntil(lambda: pdf.exists() or "Report failed" in window.statusBar().currentMessage(), timeout=120_000)
+    assert pdf.exists(), window.statusBar().currentMessage()
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "report"))
+    from pdf_pages import pages
+
+    (t1, _), (t2, _) = pages(pdf)
+    assert "operator app, simulated devices" in t1 and "p_S (probe point)" in t1
+    assert "at the pre-contact pose" in t2 and "overall RMS" in t2
 
 
 def devices_envelope_ok(c, T) -> bool:

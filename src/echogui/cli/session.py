@@ -1,8 +1,8 @@
-"""echogui session open|export|reprocess SESSION_DIR ..."""
+"""echogui session open|export|reprocess|report SESSION_DIR ..."""
 
 from __future__ import annotations
 
-HELP = "inspect, export or reprocess a saved session folder offline"
+HELP = "inspect, export, reprocess or report a saved session folder offline"
 
 
 def add_arguments(p):
@@ -23,10 +23,27 @@ def add_arguments(p):
     r.add_argument("--method", choices=tuple(methods.SUMMARIES), default=methods.DEFAULT, help=methods.help_text())
     axis_argument(r, "--head-axis", "+y", "patient head direction in {B}")
     axis_argument(r, "--anterior-axis", "+z", "out-of-chest direction in {B}")
+    rp = sub.add_parser("report", help="write the examination report (PDF): identifiers without the patient, "
+                                       "calibration, coverage, pose, 3D snapshot, timings")
+    rp.add_argument("session", metavar="SESSION_DIR")
+    rp.add_argument("-o", "--output", required=True, metavar="REPORT.pdf")
+    rp.add_argument("--no-snapshot", action="store_true", help="leave the 3D snapshot out (no OpenGL needed)")
 
 
 def run(args) -> int:
-    return {"open": _open, "export": _export, "reprocess": _reprocess}[args.action](args)
+    return {"open": _open, "export": _export, "reprocess": _reprocess, "report": _report}[args.action](args)
+
+
+def _report(args) -> int:
+    from echogui.cli._common import output_path
+    from echogui.core.errors import InputError
+    from echogui.report.pdf import write_report
+
+    out = output_path(args.output)
+    if out.suffix.lower() != ".pdf":
+        raise InputError("the report is a PDF: name the output REPORT.pdf", out)
+    print(write_report(args.session, out, snapshot=not args.no_snapshot))
+    return 0
 
 
 def _open(args) -> int:

@@ -28,6 +28,7 @@ from echogui.core.errors import InputError
 from echogui.core.geometry import transform_points
 from echogui.core.planning import DEFAULT_LAYOUT, NOMINAL_T_C_L
 from echogui.devices.safety import SafetyConfig, SafetyEnvelope
+from echogui.report.pdf import write_report
 from echogui.gui.pages.calibrate import CalibratePage
 from echogui.gui.pages.connect import ConnectPage
 from echogui.gui.pages.estimate import EstimatePage
@@ -37,7 +38,7 @@ from echogui.gui.pages.sweeps import SweepsPage
 from echogui.gui.session_controller import SessionController
 from echogui.gui.settings import SettingsDialog, load_settings, save_settings
 from echogui.gui.status import StatusArea
-from echogui.gui.workers import TaskRunner
+from echogui.gui.workers import Step, TaskRunner
 from echogui.gui.wizard import Wizard
 from echogui.workflow.calibrate import board_points_B
 from echogui.workflow.settings import AppSettings
@@ -135,6 +136,10 @@ class MainWindow(QMainWindow):
         self._export_runner = TaskRunner("export", self)
         self._export_runner.finished.connect(self._on_exported)
         self._export_runner.failed.connect(partial(self.show_error, "Export failed"))
+        # the report in a child process: its off-screen render and matplotlib stay out of the window's
+        self._report_runner = TaskRunner("report", self)
+        self._report_runner.finished.connect(self._on_report_written)
+        self._report_runner.failed.connect(partial(self.show_error, "Report failed"))
 
         c = self.controller
         c.error.connect(self.show_error)
@@ -148,6 +153,7 @@ class MainWindow(QMainWindow):
         c.devices_changed.connect(self._on_devices_changed)
         self.pages["connect"].open_session_requested.connect(self.open_session_dialog)
         self.pages["review"].export_requested.connect(self.export_dialog)
+        self.pages["review"].report_requested.connect(self.report_dialog)
         self._setup_scene()
         self.resize(1600, 1000)
         self.statusBar().showMessage("Ready. Start with Connect, or File → Open session to review an old one.")
@@ -161,11 +167,13 @@ class MainWindow(QMainWindow):
         self.recent_menu = m.addMenu("Open &recent")
         self.recent_menu.aboutToShow.connect(self._fill_recent)
         self.action_export = QAction("&Export session…", self, triggered=self.export_dialog)
+        self.action_report = QAction("Export &report (PDF)…", self, triggered=self.report_dialog)
         self.action_quit = QAction("&Quit", self, shortcut=QKeySequence.Quit, triggered=self.close)
         m.addAction(self.action_new)
         m.addAction(self.action_open)
         m.addMenu(self.recent_menu)
         m.addAction(self.action_export)
+        m.addAction(self.action_report)
         m.addSeparator()
         m.addAction(self.action_quit)
         t = self.menuBar().addMenu("&Tools")
@@ -347,6 +355,32 @@ class MainWindow(QMainWindow):
     def _on_exported(self, dest) -> None:
         self.show_message(f"Session exported to {dest}")
 
+    @Slot()
+    def report_dialog(self) -> None:
+        s = self.controller.session
+        if s is None:
+            self.show_error("No report to make", "Open or record a session first.")
+            return
+        default = str(Path.home() / f"echogui-report-{s.path.name}.pdf")
+        dest, _ = QFileDialog.getSaveFileName(self, "Export the examination report", default, "PDF (*.pdf)")
+        if dest:
+            self.export_report(dest)
+
+    def export_report(self, dest: str | Path) -> None:
+        """Write the session's examination report (`echogui.report`) to `dest`, in the background."""
+        s = self.controller.session
+        if s is None or self._report_runner.running:
+            return
+        dest = Path(dest)
+        if dest.suffix.lower() != ".pdf":
+            dest = dest.with_suffix(".pdf")
+        self.statusBar().showMessage("Writing the examination report…")
+        self._report_runner.start(Step(write_report, str(s.path), str(dest), in_child=True))
+
+    @Slot(object)
+    def _on_report_written(self, dest) -> None:
+        self.show_message(f"Examination report written to {dest}")
+
     # --- settings ------------------------------------------------------------------------
     @Slot()
     def settings_dialog(self) -> None:
@@ -438,6 +472,7 @@ class MainWindow(QMainWindow):
         for p in self.pages.values():
             p.shutdown()
         self._export_runner.wait()
+        self._report_runner.wait()
         self.controller.shutdown()
         self.status_area.tcp_text.stop()
         if self.viewport is not None:

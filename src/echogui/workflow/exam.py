@@ -91,6 +91,8 @@ def run_exam(session: Session, options: ExamOptions = ExamOptions(), *, progress
         finally:
             devices.close()
     finally:
+        # the steps' wall times, for the examination report (`echogui session report`)
+        exam.save("event", lambda s: s.log_event("examination steps", timings_s=dict(timings)))
         exam.detach_log()
     return ExamReport(session.path, float(exam.calibration.overall_rms_m), len(exam.raw_cloud.points),
                       bool(exam.pose["converged"]), exam.moved_to_precontact, exam.pose, timings)

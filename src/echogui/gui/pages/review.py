@@ -29,6 +29,7 @@ class ReviewPage(Page):
                  "envelope (with the scanned body as an obstacle) before anything moves; STOP halts it at "
                  "once. Then take over by teleoperation.")
     export_requested = Signal()
+    report_requested = Signal()
 
     def __init__(self, controller, viewport=None, parent=None):
         super().__init__(controller, viewport, parent)
@@ -39,8 +40,10 @@ class ReviewPage(Page):
         self.move_button = QPushButton("Move to pre-contact pose…")
         self.move_button.setStyleSheet("font-weight: bold;")
         self.export_button = QPushButton("Export session…")
+        self.report_button = QPushButton("Export report (PDF)…")
         row.addWidget(self.move_button)
         row.addWidget(self.export_button)
+        row.addWidget(self.report_button)
         row.addStretch(1)
         self.layout_.addLayout(row)
         self.progress = QProgressBar()
@@ -62,6 +65,7 @@ class ReviewPage(Page):
                                    cancelled=self._on_cancelled, done=self._refresh)
         self.move_button.clicked.connect(self.ask_move)
         self.export_button.clicked.connect(self.export_requested)
+        self.report_button.clicked.connect(self.report_requested)
         for sig in (controller.pose_changed, controller.devices_changed):
             sig.connect(self._refresh)
         self._refresh()
@@ -85,6 +89,7 @@ class ReviewPage(Page):
                 self.pose_label.setText(f"The pose cannot be shown: {exc}")
         self.move_button.setEnabled(pose is not None and c.connected and not self.busy)
         self.export_button.setEnabled(c.session is not None)
+        self.report_button.setEnabled(c.session is not None)
         if pose is not None and not c.connected:
             self.state_label.setText("Offline: no robot connected, the pose can be viewed and exported.")
 
