@@ -34,3 +34,17 @@ def test_joint_limits_and_unwrapping():
     q = np.array([0.0, 0.0, 3.5, 0.0, 0.0, 0.0])
     assert not kin.within_joint_limits(q)  # the elbow stops at ±π
     assert np.allclose(kin.unwrap_to(np.array([3.0] * 6), np.array([-3.0] * 6)), 3.0 - 2 * np.pi)
+
+
+def test_the_dh_frames_end_at_the_flange_and_start_at_the_base():
+    from echogui.core.kinematics import DH_D, fk, joint_frames
+
+    rng = np.random.default_rng(3)
+    for q in rng.uniform(-np.pi, np.pi, (20, 6)):
+        F = joint_frames(q)
+        assert F.shape == (7, 4, 4)
+        assert np.allclose(F[0], np.eye(4))
+        assert np.allclose(F[6], fk(q), atol=1e-12)  # the same arm as ur_analytic_ik's
+        assert np.isclose(F[1][2, 3], DH_D[0])  # the shoulder sits d1 above the base
+        for T in F:
+            assert np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)

@@ -61,3 +61,44 @@ def test_the_calibration_plots_bar_every_pose_and_mark_the_outliers():
     assert bars[3].get_facecolor() != bars[0].get_facecolor()  # the outlier pose is red
     draw_empty(ax_rms, ax_hist)
     assert not ax_rms.patches and ax_rms.texts[0].get_text() == "no calibration yet"
+
+
+def test_the_arm_parts_are_rigid_in_their_frames_and_reach_the_tcp():
+    from echogui.core import kinematics as kin
+    from echogui.core.geometry import transform_points
+    from echogui.drawing import robot
+
+    parts = robot.arm_parts()
+    assert [p.index for p in parts] == [0, 1, 2, 3, 4, 5, 6, 6]
+    rng = np.random.default_rng(1)
+    for q in (kin.HOME_Q, rng.uniform(-2, 2, 6)):
+        poses = robot.part_poses(q)
+        F = kin.joint_frames(q)
+        # link k spans from frame k-1's origin to frame k's, whatever the joint angles
+        for k in range(1, 7):
+            pts = transform_points(poses[k], np.asarray(parts[k].mesh.points))
+            for origin in (F[k - 1][:3, 3], F[k][:3, 3]):
+                assert np.min(np.linalg.norm(pts - origin, axis=1)) < 0.08
+        tool = transform_points(poses[7], np.asarray(parts[7].mesh.points))
+        tcp = kin.fk(q, kin.tcp_transform())[:3, 3]
+        assert np.min(np.linalg.norm(tool - tcp, axis=1)) < 0.02  # the probe ends at the TCP
+    sk = robot.skeleton(kin.HOME_Q)
+    assert sk.shape == (8, 3) and np.allclose(sk[-1], kin.fk(kin.HOME_Q, kin.tcp_transform())[:3, 3])
+
+
+def test_the_swept_envelope_is_coloured_by_the_verdict_and_follows_the_arm():
+    from echogui.core import kinematics as kin
+    from echogui.core.trajectory import JointPath
+    from echogui.drawing import robot
+
+    Q = JointPath(kin.HOME_Q, kin.HOME_Q + [0.5, 0.2, -0.2, 0, 0.3, 0]).qs(np.linspace(0, 1, 40))
+    glyphs = robot.swept_envelope([(Q, True), (Q[:10], False)])
+    by = {g.suffix: g for g in glyphs}
+    assert set(by) == {"_ok_sweep", "_ok_lines", "_bad_sweep", "_bad_lines"}
+    assert by["_ok_sweep"].style["color"] == meshes.COLOURS["path_ok"]
+    assert by["_bad_lines"].style["color"] == meshes.COLOURS["path_bad"]
+    pts = np.asarray(by["_ok_sweep"].mesh.points)
+    for q in (Q[0], Q[-1]):  # the arm's outline at both ends is on the envelope
+        assert np.allclose(pts[np.argmin(np.linalg.norm(pts - robot.skeleton(q)[-1], axis=1))],
+                           robot.skeleton(q)[-1])
+    assert robot.swept_envelope([]) == []

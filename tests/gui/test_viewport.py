@@ -248,3 +248,44 @@ def test_frames_on_the_gui_thread_when_the_render_thread_is_off(qtbot, monkeypat
     v.close_viewport()
     v.close()
     v.deleteLater()
+
+
+def test_the_robot_is_moved_by_its_actors_transforms_not_rebuilt(view, qtbot):
+    from echogui.core import kinematics as kin
+
+    v = view
+    v.show_robot(kin.HOME_Q)
+    v.render_immediately()
+    names = [n for n in v.plotter.actors if n.startswith("robot_")]
+    assert len(names) == 8
+    actors = {n: v.plotter.actors[n] for n in names}
+    data = {n: a.GetMapper().GetInput() for n, a in actors.items()}
+    updates = v.robot_updates
+    q = kin.HOME_Q + [0.3, -0.2, 0.1, 0.0, 0.4, 0.0]
+    v.show_robot(q)
+    v.show_robot(q)  # the same state again: nothing to do
+    v.render_immediately()
+    assert v.robot_updates == updates + 1
+    F = kin.joint_frames(q)
+    for n, a in actors.items():
+        assert v.plotter.actors[n] is a and a.GetMapper().GetInput() is data[n]  # same actors, same meshes
+        k = min(int(n.split("_")[1]), 6)
+        M = np.array([[a.GetUserMatrix().GetElement(r, c) for c in range(4)] for r in range(4)])
+        assert np.allclose(M, F[k])
+    img = v.grab_image()
+    assert img is not None
+    v.clear_layer("robot")
+    assert not any(n.startswith("robot_") for n in v.plotter.actors)
+
+
+def test_a_plan_is_drawn_green_or_red(view, qtbot):
+    from echogui.core import kinematics as kin
+    from echogui.core.trajectory import JointPath
+
+    v = view
+    Q = JointPath(kin.HOME_Q, kin.HOME_Q + 0.3).qs(np.linspace(0, 1, 20))
+    v.show_motion_plan([(Q, True)])
+    assert "plan_ok_sweep" in v.plotter.actors and "plan_bad_sweep" not in v.plotter.actors
+    v.show_motion_plan([(Q, False)])
+    assert "plan_bad_lines" in v.plotter.actors and "plan_ok_lines" not in v.plotter.actors
+    v.render_immediately()
