@@ -32,7 +32,12 @@ LIDAR_COLOUR = "#1c7ed6"
 # Housing of joint k+1 at frame k: (radius, length) m; link k radius (k = 1..6).
 HOUSINGS = ((0.062, 0.13), (0.062, 0.14), (0.055, 0.12), (0.045, 0.11), (0.045, 0.10), (0.045, 0.09))
 LINK_RADII = (0.060, 0.052, 0.042, 0.040, 0.040, 0.035)
+# Where a plan is looked at from (a view direction for `Viewport.focus_on`): the patient's right,
+# above, toward the feet, so the arm and its swept envelope are seen beyond the chest rather than
+# in front of it.
+PLAN_VIEW = (-0.6, -0.7, 1.3)
 N_PARTS = 7
+STAND_M = 0.45  # the column under the base, drawn down past the bed top (0.20 m below {B})
 _RES = 18  # facets per cylinder: round enough at bedside distance, ~40 triangles each
 
 
@@ -65,11 +70,12 @@ def arm_parts(tcp_offset_m: float = kin.DEFAULT_TCP_OFFSET_M, T_C_L: np.ndarray 
     """The arm's parts, each in its own DH frame (built once; `part_poses` places them)."""
     F = kin.joint_frames(np.zeros(6))  # any q: link k is rigid in {k}
     parts: list[ArmPart] = []
-    # {0}: the foot on the base plate (fixed)
+    # {0}: the foot on the base plate and the stand it is mounted on (fixed)
     foot = pv.Cylinder(center=(0, 0, 0.02), direction=(0, 0, 1), radius=0.075, height=0.04,
                        resolution=_RES).triangulate()
+    stand = _cylinder((0, 0, -STAND_M), (0, 0, 0), 0.09)
     r0, l0 = HOUSINGS[0]
-    parts.append(ArmPart(0, _merge([foot]), JOINT_COLOUR))
+    parts.append(ArmPart(0, _merge([foot, stand]), JOINT_COLOUR))
     for k in range(1, N_PARTS):
         prev_in_k = transform_points(invert_T(F[k]), F[k - 1][:3, 3][None])[0]
         meshes = [_cylinder(prev_in_k, np.zeros(3), LINK_RADII[k - 1])]

@@ -15,7 +15,11 @@ from echogui.devices import motion
 from echogui.devices.acquisition import AcquisitionParams, PlanRefused
 from echogui.devices.safety import ApprovedMotion
 from echogui.workflow.connect import DeviceSet
+from echogui.workflow.control import Progress, StopToken, no_progress
 from echogui.workflow.move import approach_envelope
+
+
+MAX_JOINT_STEP_RAD = 0.5  # between two of a refused line's 24 samples: beyond it, a branch switch
 
 
 @dataclass(frozen=True)
@@ -50,18 +54,22 @@ def refused_path(T_from, T_to, q_from, label: str = "", n: int = 24,
     q = np.asarray(q_from, float)
     out = [q]
     for T in path.poses(np.linspace(0.0, 1.0, n))[1:]:
-        q = kin.ik_closest(T, q, T_ft)
-        if q is None:
+        q_next = kin.ik_closest(T, q, T_ft)
+        # unreachable, or a jump to another IK branch: the controller could not follow the
+        # line past here, and drawing the flip would only hide the point where it fails
+        if q_next is None or np.max(np.abs(q_next - q)) > MAX_JOINT_STEP_RAD:
             break
-        out.append(q)
+        out.append(q := q_next)
     return PlannedPath(np.asarray(out), False, label)
 
 
 def preview_move(devices: DeviceSet, T_target: np.ndarray, *, surface_points: np.ndarray | None = None,
-                 params: AcquisitionParams = AcquisitionParams()) -> MotionPreview:
+                 params: AcquisitionParams = AcquisitionParams(), progress: Progress = no_progress,
+                 stop: StopToken | None = None) -> MotionPreview:
     """What `workflow.move.move_to_pose` would do from where the robot is now: the same plan
     (`devices.motion.plan_move_to_pose`, with the scanned surface as the obstacle), or the
-    straight line to the target in red with the gate's reasons."""
+    straight line to the target in red with the gate's reasons. Nothing moves."""
+    progress("planning", 0.0)
     st = devices.robot.state()
     envelope = approach_envelope(devices.envelope, surface_points)
     try:

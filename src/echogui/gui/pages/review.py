@@ -6,6 +6,7 @@ import numpy as np
 from PySide6.QtCore import Signal, Slot
 from PySide6.QtWidgets import QHBoxLayout, QMessageBox, QProgressBar, QPushButton
 
+from echogui.drawing.robot import PLAN_VIEW, skeleton
 from echogui.gui.pages.base import Page, wrapped_label
 from echogui.gui.pages.manual_pick import ManualPick
 from echogui.gui.workers import Step
@@ -125,6 +126,10 @@ class ReviewPage(Page):
         if self.viewport is not None:
             self.viewport.show_motion_plan(preview.paths)
             self.viewport.set_visible("plan", True)
+            # the whole plan in view: the arm where it starts and where it ends, and the target
+            arm = [skeleton(q) for p in preview.paths if len(p.q_path) for q in (p.q_path[0], p.q_path[-1])]
+            show = np.vstack([*arm, np.asarray(self.controller.pose["probe_point_m"], float)[None]])
+            self.viewport.focus_on(show, radius_m=max(0.4, 0.9 * float(np.ptp(show, axis=0).max())), direction=PLAN_VIEW)
         if not preview.approved:
             why = "; ".join(preview.reasons) or "no path inside the safety envelope"
             self.state_label.setText("The safety gate refuses the path (red in the 3D view).")

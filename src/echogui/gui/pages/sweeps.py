@@ -6,6 +6,7 @@ import numpy as np
 from PySide6.QtCore import Slot
 from PySide6.QtWidgets import QHBoxLayout, QProgressBar, QPushButton
 
+from echogui.drawing.robot import PLAN_VIEW, skeleton
 from echogui.gui.workers import Step
 from echogui.workflow.preview import preview_sweeps
 from echogui.workflow.sweeps import PlannedSweeps, SweepRun, plan_sweeps, run_sweeps
@@ -113,10 +114,14 @@ class SweepsPage(Page):
                     for p, (ok, _) in zip(plan.paths, plan.verdicts)]
             self.viewport.show_paths(ends)
             # the arm's swept envelope over each sweep, coloured by the gate's verdict
-            self.viewport.show_motion_plan(preview_sweeps(self.controller.devices, plan).paths)
-            # the chest under the paths is where the live points will appear
+            preview = preview_sweeps(self.controller.devices, plan)
+            self.viewport.show_motion_plan(preview.paths)
+            # the chest under the paths (where the live points will appear) and the arm over them
             pts = np.vstack([np.vstack([a, b]) for a, b, _ in ends])
-            self.viewport.focus_on(np.vstack([pts, pts - [0.0, 0.0, 0.15]]), radius_m=0.45)
+            arm = [skeleton(q) for p in preview.paths for q in (p.q_path[0], p.q_path[-1])]
+            show = np.vstack([pts, pts - [0.0, 0.0, 0.15], *arm])
+            # from the patient's right, so the arm is seen beyond the chest, not in front of it
+            self.viewport.focus_on(show, radius_m=max(0.4, 0.9 * float(np.ptp(show, axis=0).max())), direction=PLAN_VIEW)
         self._refresh()
 
     @Slot(str)
