@@ -27,16 +27,22 @@ from screenshots import Shooter, offline_calibration, reexec_under_xvfb  # noqa:
 
 
 def approachable_target(c, pts, aim):
-    """The scan point nearest `aim` whose manual pose's pre-contact pose the approach gate
-    accepts (what an operator does after a refusal: pick again, a little aside)."""
+    """The scan point nearest `aim` whose pre-contact pose the gate approves a path to (what an
+    operator does after a refusal: pick again, a little aside)."""
     from echogui.workflow.manual import manual_pose
     from echogui.workflow.move import approach_envelope
+    from echogui.workflow.preview import preview_move
 
     env = approach_envelope(c.devices.envelope, c.surface_points())
     order = np.argsort(np.linalg.norm(pts[:, :2] - aim[:2], axis=1))
+    tried = 0
     for i in order[::25]:
         pose = manual_pose(c.surface_points(), pts[i], standoff_m=c.settings.standoff_mm / 1000.0)
-        if env.check_pose(np.asarray(pose["precontact_pose"])).ok:
+        T = np.asarray(pose["precontact_pose"])
+        if not env.check_pose(T).ok:
+            continue
+        tried += 1
+        if preview_move(c.devices, T, surface_points=c.surface_points()).approved or tried > 60:
             return pts[i]
     return pts[order[0]]
 

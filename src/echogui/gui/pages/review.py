@@ -10,6 +10,7 @@ from echogui.drawing.robot import PLAN_VIEW, skeleton
 from echogui.gui.pages.base import Page, wrapped_label
 from echogui.gui.pages.manual_pick import ManualPick
 from echogui.gui.workers import Step
+from echogui.workflow.manual import is_manual
 from echogui.workflow.move import move_to_pose, precontact_pose
 from echogui.workflow.preview import MotionPreview, preview_move
 from echogui.workflow.report import pose_rows
@@ -17,6 +18,8 @@ from echogui.workflow.report import pose_rows
 
 def pose_text(pose: dict, T_pre: np.ndarray | None) -> str:
     rows = pose_rows(pose, T_pre)
+    if is_manual(pose):
+        rows.insert(0, ("target", "<span style='color:#e8590c'><b>MANUAL</b>: picked by hand on the scan</span>"))
     if not pose.get("converged", True):
         rows[-1] = (rows[-1][0], rows[-1][1] + " — <span style='color:#e03131'>NOT converged</span>")
     return "<table>" + "".join(f"<tr><td><b>{k}</b>&nbsp;&nbsp;</td><td>{v}</td></tr>" for k, v in rows) + "</table>"
