@@ -1,7 +1,7 @@
 """GUI main-thread stalls with the robot drawn and moving, and how often the drawn arm updates.
 
     python benchmarks/robot_view.py [--seconds 20] [--points-per-scan 1500] [--no-stream]
-                                    [--json OUT.json]
+                                    [--arm-not-drawn] [--json OUT.json]
 
 Re-runs itself under xvfb-run when there is no X display. The real window connects to the
 simulated world (the real drivers); a worker then drives the arm back and forth by gated joint
@@ -73,6 +73,8 @@ def main(argv=None) -> int:
     p.add_argument("--seconds", type=float, default=20.0, help="measure this long with the arm moving")
     p.add_argument("--points-per-scan", type=int, default=1500)
     p.add_argument("--no-stream", action="store_true", help="diagnosis: the arm only, no live points")
+    p.add_argument("--arm-not-drawn", action="store_true",
+                   help="diagnosis (the control): the arm moves but the view does not draw it")
     p.add_argument("--json", help="write the numbers here")
     args = p.parse_args(argv)
     reexec_under_xvfb()
@@ -114,6 +116,9 @@ def main(argv=None) -> int:
         return 1
     pump(2.0)
     v = w.viewport
+    if args.arm_not_drawn:
+        v.clear_layer("robot")
+        v.show_robot = lambda *a, **k: None
     # a view of the whole arm over the bed, as the operator has it while sweeping
     v.focus_on(np.array([[0.0, 0.0, 0.0], [0.3, 0.5, 0.5], [0.0, 0.6, -0.2]]), radius_m=0.5)
 
@@ -194,13 +199,15 @@ def main(argv=None) -> int:
         "frames_hz": round(n_frames / elapsed, 1),
         "last_render_ms": round(last_render_ms, 1),
         "live_points": not args.no_stream,
+        "arm_drawn": not args.arm_not_drawn,
         "points_per_scan": args.points_per_scan,
         "target_p99_ms": TARGET_P99_MS,
         "target_arm_hz": TARGET_ARM_HZ,
         "loadavg_1min": os.getloadavg()[0],
         "cpus": os.cpu_count(),
     }
-    res["pass"] = bool(res["p99_ms"] <= TARGET_P99_MS and res["arm_scene_updates_hz"] >= TARGET_ARM_HZ)
+    res["pass"] = bool(res["p99_ms"] <= TARGET_P99_MS and
+                       (args.arm_not_drawn or res["arm_scene_updates_hz"] >= TARGET_ARM_HZ))
     print(json.dumps(res, indent=2))
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2) + "\n")
