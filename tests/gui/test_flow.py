@@ -69,6 +69,11 @@ def _plan(window, qtbot):
     assert all(ok for ok, _ in sw.plan.verdicts), sw.verdict.text()
     assert sw.verdict.text().count("approved") == len(sw.plan.paths) == 2
     assert window.viewport.has_layer("paths")
+    # the arm's plan before it moves: the transfers to each sweep and the sweeps, all approved
+    assert sw.preview is not None and sw.preview.approved, sw.preview
+    labels = [p.label for p in sw.preview.paths]
+    assert {"sweep 1", "sweep 2", "to sweep 2"} <= set(labels), labels
+    assert "plan_ok_lines" in window.viewport.plotter.actors and "With the transfers" in sw.verdict.text()
     assert sw.start_button.isEnabled()
     return sw
 
@@ -356,9 +361,13 @@ def test_new_sweeps_from_the_precontact_pose_retreat_along_the_probe_axis_first(
     box = sw.retreat_box
     assert box is not None and box.isVisible()
     assert "back out" in box.text() and "probe axis" in box.text()
+    # the retreat is drawn before the question: green, approved against the scanned surface
+    actors = window.viewport.plotter.actors
+    assert "plan_ok_lines" in actors and "plan_bad_lines" not in actors
     assert box.defaultButton() is box.button(box.StandardButton.Cancel)
     box.button(box.StandardButton.Cancel).click()
     qtbot.waitUntil(lambda: sw.retreat_box is None, timeout=5000)
+    assert not window.viewport.has_layer("plan")  # not going: the retreat is no longer shown
     assert not sw.busy and "sweeps" not in c.failures
     assert np.linalg.norm(tcp_now(c.devices)[:3, 3] - T_pre[:3, 3]) < 0.001
 

@@ -35,8 +35,23 @@ def test_a_refused_line_is_drawn_as_far_as_the_arm_reaches():
     assert np.allclose(p.q_path[0], q0)
 
 
+class _Robot:
+    """A robot standing still at q: what the previews read of it."""
+
+    def __init__(self, q):
+        self.q = np.asarray(q, float)
+        self.T_B_C = kin.fk(self.q, kin.tcp_transform())
+
+    def state(self):
+        return self
+
+
 class _Devices:
     envelope = workcell_envelope(DEFAULT_LAYOUT)
+    layout = DEFAULT_LAYOUT
+
+    def __init__(self, q=None):
+        self.robot = _Robot(default_start_q() if q is None else q)
 
 
 def test_sweep_preview_keeps_each_verdict():
@@ -48,7 +63,83 @@ def test_sweep_preview_keeps_each_verdict():
     ok = env.approve_linear(T0, T1, 0.05, 0.5, q_from=q0)
     planned = PlannedSweeps([SweepPath(T0, T1, 0.05), SweepPath(T0, T1, 0.05)],
                             [(True, []), (False, ["path crosses the head-side safety plane"])], [ok, None])
-    pv = preview_sweeps(_Devices(), planned)
+    pv = preview_sweeps(_Devices(q0), planned)  # the robot at the first sweep's start: no transfer
     assert not pv.approved and [p.approved for p in pv.paths] == [True, False]
     assert pv.reasons == ["sweep 2: path crosses the head-side safety plane"]
-    assert pv.motions == [ok] and pv.duration_s > 0
+    assert len(pv.motions) == 1 and pv.duration_s > 0
+    assert np.allclose(pv.paths[0].q_path[0], q0, atol=1e-6)
+
+
+def test_the_sweeps_preview_shows_the_transfers_the_capture_runs():
+    """From where the robot is to the first sweep, that sweep, on to the second from where the
+    first ends (each from the end it reaches sooner, as `sweep_capture` plans them)."""
+    from echogui.core.planning import NOMINAL_T_C_L
+    from echogui.devices.acquisition import AcquisitionParams
+    from echogui.devices.capture import plan_sweep_start
+    from echogui.workflow.sweeps import plan_sweeps
+
+    d = _Devices()
+    planned = plan_sweeps(d, NOMINAL_T_C_L, clearance_m=0.15, speed_m_s=0.05)
+    assert planned.all_approved
+    pv = preview_sweeps(d, planned)
+    assert pv.approved and not pv.reasons
+    labels = [p.label for p in pv.paths]
+    assert labels[0] == "to sweep 1" and labels.count("sweep 1") == 1 and labels.count("sweep 2") == 1
+    assert labels.index("to sweep 2") > labels.index("sweep 1")
+    assert np.allclose(pv.paths[0].q_path[0], d.robot.q, atol=1e-6)  # it starts where the arm is
+    # every motion starts where the one before it ended: one continuous path of the arm
+    for a, b in zip(pv.paths, pv.paths[1:]):
+        assert np.allclose(a.q_path[-1], b.q_path[0], atol=1e-4)
+    # the first transfer is the one the capture would run from here
+    transfer, T_first, _ = plan_sweep_start(d.envelope, d.robot.state(), planned.paths[0], AcquisitionParams())
+    assert np.allclose(pv.motions[len(transfer) - 1].T_to, T_first, atol=1e-6)
+    first = labels.index("sweep 1")
+    assert np.allclose(kin.fk(pv.paths[first].q_path[0], kin.tcp_transform()), T_first, atol=1e-6)
+
+
+def test_a_refused_transfer_is_drawn_red_with_the_gates_reason():
+    """A robot that cannot leave where it stands (the probe down near the chest, where the gate
+    refuses every transfer): the transfer in red, its reason, and the sweeps still drawn."""
+    from echogui.core.planning import NOMINAL_T_C_L
+    from echogui.workflow.sweeps import plan_sweeps
+
+    d = _Devices()
+    planned = plan_sweeps(d, NOMINAL_T_C_L, clearance_m=0.15, speed_m_s=0.05)
+    T = np.asarray(planned.paths[0].T_start, float).copy()
+    T[2, 3] -= 0.13  # 2 cm over the chest
+    assert not d.envelope.check_pose(T).ok
+    q = kin.ik_closest(T, np.asarray(planned.approved[0].q_from), kin.tcp_transform())
+    d.robot = _Robot(q)
+    pv = preview_sweeps(d, planned)
+    assert not pv.approved and pv.reasons and pv.reasons[0].startswith("the move to sweep 1")
+    assert not pv.paths[0].approved and pv.paths[0].label == "to sweep 1"
+    assert [p.label for p in pv.paths if p.approved] == ["sweep 1", "sweep 2"]
+
+
+def test_the_retreat_preview_is_the_retreat_that_runs():
+    """From near the chest (where the gate refuses every transfer): the straight move back along
+    the probe axis to where the transfer gate accepts the TCP, approved against the scanned
+    surface; nothing to draw once the probe is clear."""
+    from echogui.core.planning import NOMINAL_T_C_L
+    from echogui.devices.acquisition import AcquisitionParams
+    from echogui.workflow.preview import preview_retreat
+    from echogui.workflow.sweeps import plan_sweeps
+
+    d = _Devices()
+    planned = plan_sweeps(d, NOMINAL_T_C_L, clearance_m=0.15, speed_m_s=0.05)
+    T = np.asarray(planned.paths[0].T_start, float).copy()
+    T[2, 3] -= 0.13
+    d.robot = _Robot(kin.ik_closest(T, np.asarray(planned.approved[0].q_from), kin.tcp_transform()))
+    # the scanned skin 3 cm under the probe
+    rng = np.random.default_rng(0)
+    xy = T[:2, 3] + rng.uniform(-0.15, 0.15, (4000, 2))
+    surface = np.c_[xy, np.full(len(xy), T[2, 3] - 0.03)]
+    pv = preview_retreat(d, surface)
+    assert pv.approved and len(pv.motions) == 1 and [p.label for p in pv.paths] == ["retreat"]
+    m = pv.motions[0]
+    assert np.allclose(pv.paths[0].q_path[0], d.robot.q, atol=1e-6)
+    back = m.T_to[:3, 3] - T[:3, 3]
+    assert np.allclose(back / np.linalg.norm(back), -T[:3, 2], atol=1e-6)  # along the probe axis, out
+    assert d.envelope.check_pose(m.T_to).ok and 0 < np.linalg.norm(back) <= AcquisitionParams().max_retreat_m
+    d.robot = _Robot(m.q_to)
+    assert preview_retreat(d, surface).paths == []  # clear: no retreat

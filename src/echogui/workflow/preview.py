@@ -13,7 +13,8 @@ from echogui.core import kinematics as kin
 from echogui.core.trajectory import LinearPath
 from echogui.devices import motion
 from echogui.devices.acquisition import AcquisitionParams, PlanRefused
-from echogui.devices.safety import ApprovedMotion
+from echogui.devices.capture import plan_sweep_start
+from echogui.devices.safety import ApprovedMotion, SafetyViolation
 from echogui.workflow.connect import DeviceSet
 from echogui.workflow.control import Progress, StopToken, no_progress
 from echogui.workflow.move import approach_envelope
@@ -80,18 +81,72 @@ def preview_move(devices: DeviceSet, T_target: np.ndarray, *, surface_points: np
     return MotionPreview(approved_paths(motions, "to the target"), True, [], list(motions))
 
 
-def preview_sweeps(devices: DeviceSet, planned) -> MotionPreview:
-    """The planned sweeps (`workflow.sweeps.PlannedSweeps`) with their verdicts; a refused
-    sweep is drawn from its start pose along its line, on the IK branch nearest home."""
+def preview_retreat(devices: DeviceSet, surface_points: np.ndarray | None,
+                    params: AcquisitionParams = AcquisitionParams()) -> MotionPreview:
+    """The retreat along the probe axis that `workflow.move.clear_of_the_body` makes from near
+    the body before a transfer (`devices.motion.plan_retreat`, approved against the scanned
+    surface as the motion is). No paths when the probe is clear already; when the gate refuses
+    it, the line back along the axis in red with the reasons."""
+    st = devices.robot.state()
+    T0, q0 = np.asarray(st.T_B_C, float), np.asarray(st.q, float)
+    near = approach_envelope(devices.envelope, surface_points)
+    try:
+        m = motion.plan_retreat(near, devices.envelope, T0, q0, params)
+    except PlanRefused as exc:
+        T1 = T0.copy()
+        T1[:3, 3] -= params.max_retreat_m * T0[:3, 2]  # back out along -z_C, as far as a retreat may go
+        return MotionPreview([refused_path(T0, T1, q0, "retreat")], False, list(exc.reasons) or [str(exc)])
+    if m is None:
+        return MotionPreview([], True)
+    return MotionPreview(approved_paths([m], "retreat"), True, [], [m])
+
+
+def preview_sweeps(devices: DeviceSet, planned, params: AcquisitionParams = AcquisitionParams()) -> MotionPreview:
+    """The planned sweeps (`workflow.sweeps.PlannedSweeps`) with their verdicts, and the
+    transfers that take the arm to each, as the capture plans them
+    (`devices.capture.plan_sweep_start`: from where the robot is now, then from where the
+    previous sweep ends, each sweep from the end the arm reaches sooner). A refused sweep is
+    drawn from its start along its line, on the IK branch nearest home; a refused transfer
+    along its straight line. After a refusal the arm's start for the next sweep is unknown:
+    that sweep is drawn alone."""
     paths, reasons, motions = [], [], []
+    st = devices.robot.state()
+    at: tuple[np.ndarray, np.ndarray] | None = (np.asarray(st.T_B_C, float), np.asarray(st.q, float))
     for i, (p, (ok, why), m) in enumerate(zip(planned.paths, planned.verdicts, planned.approved)):
         label = f"sweep {i + 1}"
-        if ok and m is not None:
+        if not ok or m is None:
+            reasons += [f"{label}: {r}" for r in why]
+            q0 = kin.ik_nearest_home(p.T_start, kin.tcp_transform(devices.envelope.config.tcp_offset_m))
+            if q0 is not None:
+                paths.append(refused_path(p.T_start, p.T_end, q0, label))
+            at = None
+            continue
+        if at is None:
             paths += approved_paths([m], label)
             motions.append(m)
             continue
-        reasons += [f"{label}: {r}" for r in why]
-        q0 = kin.ik_nearest_home(p.T_start, kin.tcp_transform(devices.envelope.config.tcp_offset_m))
-        if q0 is not None:
-            paths.append(refused_path(p.T_start, p.T_end, q0, label))
-    return MotionPreview(paths, bool(planned.all_approved), reasons, motions)
+        T, q = at
+        try:
+            transfer, T_first, T_last = plan_sweep_start(devices.envelope, _At(T, q), p, params)
+            q_first = np.asarray(transfer[-1].q_to, float) if transfer else q
+            sweep = devices.envelope.approve_linear(T_first, T_last, p.speed_m_s, params.sweep_acc_m_s2,
+                                                    q_from=q_first)
+        except (PlanRefused, SafetyViolation) as exc:
+            reasons.append(f"the move to {label}: {'; '.join(exc.reasons) or exc}")
+            paths.append(refused_path(T, p.T_start, q, f"to {label}"))
+            paths += approved_paths([m], label)
+            motions.append(m)
+            at = None
+            continue
+        paths += approved_paths(list(transfer), f"to {label}") + approved_paths([sweep], label)
+        motions += [*transfer, sweep]
+        at = (np.asarray(sweep.T_to, float), np.asarray(sweep.q_to, float))
+    return MotionPreview(paths, bool(planned.all_approved) and not reasons, reasons, motions)
+
+
+@dataclass(frozen=True)
+class _At:
+    """Where the arm is when a motion starts: what `plan_sweep_start` reads of a robot state."""
+
+    T_B_C: np.ndarray
+    q: np.ndarray

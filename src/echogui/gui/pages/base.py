@@ -9,6 +9,7 @@ from PySide6.QtWidgets import QLabel, QMessageBox, QPushButton, QVBoxLayout, QWi
 
 from echogui.gui.workers import TaskRunner
 from echogui.workflow.move import NO_SCAN_TO_RETREAT, retreat_distance, tcp_now
+from echogui.workflow.preview import preview_retreat
 
 
 class Page(QWidget):
@@ -64,9 +65,12 @@ class Page(QWidget):
             c.error.emit(f"Cannot start {what}", NO_SCAN_TO_RETREAT)
             return
         speed = 1000.0 * params.retreat_speed_m_s
+        self.show_retreat_plan(params)
 
         def answered(confirmed: bool) -> None:
             self.retreat_box = None
+            if not confirmed and self.viewport is not None:
+                self.viewport.clear_layer("plan")
             if confirmed:
                 start(True)
             else:
@@ -75,9 +79,21 @@ class Page(QWidget):
         self.retreat_box, self.retreat_confirm_button = self.ask(
             QMessageBox.Warning, "Retreat first?",
             "The probe is near the patient (for instance at the pre-contact pose), where the safety envelope refuses "
-            f"the transfer to {what}.\n\nThe robot will first back out {d * 1000:.0f} mm along the probe axis at "
+            f"the transfer to {what}.\n\nThe robot will first back out {d * 1000:.0f} mm along the probe axis (drawn in "
+            f"the 3D view) at "
             f"{speed:.0f} mm/s to a safe height, then start {what}.\n\n"
             "Is the path clear? STOP (Esc / Space) halts the robot.", "Retreat and start", answered)
+
+    def show_retreat_plan(self, params) -> None:
+        """The retreat drawn before the question (the arm's swept envelope, green when the gate
+        approves it against the scanned surface, red when it refuses); a straight line along the
+        probe axis, so it is planned here (a few ms), not in a worker."""
+        if self.viewport is None:
+            return
+        c = self.controller
+        preview = preview_retreat(c.devices, c.surface_points(), params)
+        self.viewport.show_motion_plan(preview.paths)
+        self.viewport.set_visible("plan", True)
 
     def ask(self, icon, title: str, text: str, accept: str,
             on_answer: Callable[[bool], None]) -> tuple[QMessageBox, QPushButton]:

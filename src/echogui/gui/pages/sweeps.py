@@ -8,7 +8,7 @@ from PySide6.QtWidgets import QHBoxLayout, QProgressBar, QPushButton
 
 from echogui.drawing.robot import PLAN_VIEW, skeleton
 from echogui.gui.workers import Step
-from echogui.workflow.preview import preview_sweeps
+from echogui.workflow.preview import MotionPreview, preview_sweeps
 from echogui.workflow.sweeps import PlannedSweeps, SweepRun, plan_sweeps, run_sweeps
 from echogui.gui.pages.base import Page, ThrottledText, wrapped_label
 
@@ -43,6 +43,7 @@ class SweepsPage(Page):
         self._points_text = ThrottledText(self.points_label, hz=2.0)
         self.layout_.addStretch(1)
         self.plan = None
+        self.preview: MotionPreview | None = None  # what the arm will do, shown before Start
         self._plan_runner = self.runner("plan", finished=self._on_planned, failed=self._on_plan_failed)
         self._sweep_runner = self.runner("sweep",
                                          progress=self._on_progress, data=self._on_points,
@@ -95,26 +96,37 @@ class SweepsPage(Page):
         self.plan = None  # the robot or the calibration may have changed since the last plan
         self.verdict.setText("Planning…")
         o, T_C_L = c.settings.exam_options(), np.asarray(c.calibration.T_C_L)
-        self._plan_runner.start(lambda _ctx: plan_sweeps(c.devices, T_C_L, clearance_m=o.clearance_m,
-                                                         speed_m_s=o.sweep_speed_m_s, params=o.acquisition))
+        devices = c.devices
+
+        def plan(_ctx):
+            planned = plan_sweeps(devices, T_C_L, clearance_m=o.clearance_m, speed_m_s=o.sweep_speed_m_s,
+                                  params=o.acquisition)
+            # what the arm will do, transfers included, for the 3D view (IK along every motion)
+            return planned, preview_sweeps(devices, planned, o.acquisition)
+
+        self._plan_runner.start(plan)
         self._refresh()
 
     @Slot(object)
-    def _on_planned(self, plan: PlannedSweeps) -> None:
-        self.plan = plan
+    def _on_planned(self, result: tuple[PlannedSweeps, MotionPreview]) -> None:
+        plan, preview = result
+        self.plan, self.preview = plan, preview
         lines = []
         for i, (path, (ok, reasons)) in enumerate(zip(plan.paths, plan.verdicts)):
             a, b = np.asarray(path.T_start)[:3, 3], np.asarray(path.T_end)[:3, 3]
             length = 1000.0 * np.linalg.norm(b - a)
             text = "approved" if ok else "REFUSED: " + "; ".join(reasons)
             lines.append(f"Sweep {i + 1}: {length:.0f} mm at {1000 * path.speed_m_s:.0f} mm/s — {text}")
+        lines += [f"REFUSED: {r}" for r in preview.reasons if r.startswith("the move to")]
+        if preview.motions and preview.approved:
+            lines.append(f"With the transfers: {len(preview.motions)} motions, about {preview.duration_s:.0f} s, "
+                         "all inside the safety envelope (green in the 3D view)")
         self.verdict.setText("<br>".join(lines))
         if self.viewport is not None:
             ends = [(np.asarray(p.T_start)[:3, 3], np.asarray(p.T_end)[:3, 3], ok)
                     for p, (ok, _) in zip(plan.paths, plan.verdicts)]
             self.viewport.show_paths(ends)
-            # the arm's swept envelope over each sweep, coloured by the gate's verdict
-            preview = preview_sweeps(self.controller.devices, plan)
+            # the arm's swept envelope over each transfer and sweep, coloured by the gate's verdict
             self.viewport.show_motion_plan(preview.paths)
             # the chest under the paths (where the live points will appear) and the arm over them
             pts = np.vstack([np.vstack([a, b]) for a, b, _ in ends])
