@@ -149,7 +149,7 @@ def main(argv=None) -> int:
             sh.n += 1
             path = out / f"{sh.n:02d}-report-page{i + 1}.png"
             doc[i].render(scale=1.3).to_pil().save(path)
-            print(f"saved {path.relative_to(REPO)}", flush=True)
+            print(f"saved {path.relative_to(REPO) if path.is_relative_to(REPO) else path}", flush=True)
         doc.close()
     finally:
         w.close()

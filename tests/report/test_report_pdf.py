@@ -111,6 +111,8 @@ def test_a_session_with_only_a_calibration(tmp_path, simulated, capsys):
     (t1, _), (t2, _) = report(tmp_path, s, capsys)
     assert "No pose in this session." in t1 and "No scan in this session." in t1 + t2
     assert "overall RMS" in t2
+    # no capture in the session: a calibration reused from another one, however recent
+    assert "reused" in t2 and "made in this examination" not in t2
 
 
 @pytest.mark.parametrize("damage, words", [

@@ -145,14 +145,20 @@ class ReportContent:
     notes: list[str] = field(default_factory=list)
 
 
-def _calibration_summary(cal: CalibrationResult, exam_start: dt.datetime | None) -> CalibrationSummary:
+def _calibration_summary(cal: CalibrationResult, exam_start: dt.datetime | None,
+                         captured_here: bool) -> CalibrationSummary:
+    """`captured_here`: the session holds the calibration's capture (made in it); a calibration
+    reused from an earlier one has none, however recent it is."""
     created = parse_utc(cal.created_utc)
-    if created is None or exam_start is None:
-        age = "age unknown"
+    delta = None if created is None or exam_start is None else (exam_start - created).total_seconds()
+    if captured_here and (delta is None or delta <= 60):
+        age = "made in this examination"
+    elif delta is None:
+        age = "reused, age unknown"
+    elif delta > 0:
+        age = f"made {span_text(delta)} before the examination started (reused)"
     else:
-        delta = (exam_start - created).total_seconds()
-        age = (f"made {span_text(delta)} before the examination started (reused)" if delta > 60
-               else "made in this examination")
+        age = "reused (made elsewhere during this examination)"
     degeneracy = cal.degeneracy
     if isinstance(degeneracy, dict):
         degeneracy = "; ".join(f"{k}: {v}" for k, v in degeneracy.items() if not isinstance(v, (list, dict)))
@@ -204,7 +210,8 @@ def collect(session_dir: str | Path, layout: WorkcellLayout = DEFAULT_LAYOUT) ->
     source = "echogui exam (headless)" if meta.get("source") == "echogui exam" else "operator app"
     if meta.get("profile"):
         source += f", {meta['profile']} devices"
-    cal = _calibration_summary(s.load_calibration(), start) if s.has("calibration") else None
+    cal = (_calibration_summary(s.load_calibration(), start, s.has("calibration_capture"))
+           if s.has("calibration") else None)
     raw = np.asarray(s.load_raw_cloud().points, float) if s.has("raw_cloud") else None
     clean = None
     if s.has("clean_cloud"):
