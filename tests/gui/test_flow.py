@@ -70,6 +70,11 @@ def _plan(window, qtbot):
     assert all(ok for ok, _ in sw.plan.verdicts), sw.verdict.text()
     assert sw.verdict.text().count("approved") == len(sw.plan.paths) == 2
     assert window.viewport.has_layer("paths")
+    # the arm's plan before it moves: the transfers to each sweep and the sweeps, all approved
+    assert sw.preview is not None and sw.preview.approved, sw.preview
+    labels = [p.label for p in sw.preview.paths]
+    assert {"sweep 1", "sweep 2", "to sweep 2"} <= set(labels), labels
+    assert "plan_ok_lines" in window.viewport.plotter.actors and "With the transfers" in sw.verdict.text()
     assert sw.start_button.isEnabled()
     return sw
 
@@ -84,7 +89,7 @@ def _start_and_wait_mid_sweep(window, qtbot):
     return sw
 
 
-def test_bedside_flow_to_the_precontact_pose(window, qtbot):
+def test_bedside_flow_to_the_precontact_pose(window, qtbot, tmp_path):
     c, wz, v = window.controller, window.wizard, window.viewport
     window.settings.evaluation_mode = True
     _fast(window)
@@ -168,9 +173,15 @@ def test_bedside_flow_to_the_precontact_pose(window, qtbot):
     target_T = rv.target()
     assert devices_envelope_ok(c, target_T)
     assert "p_S" in rv.pose_label.text() and "chest shape model" in rv.pose_label.text()
-    assert "predicted error" in rv.pose_label.text() and " mm (1 σ" in rv.pose_label.text()
+    assert "p_S uncertainty" in rv.pose_label.text() and " mm (1 sigma" in rv.pose_label.text()
     rv.move_button.click()
-    assert rv.confirm_box is not None and rv.confirm_box.isVisible()
+    # planned first: the arm's swept envelope in the view, green (approved), then the question
+    qtbot.waitUntil(lambda: rv.confirm_box is not None or "review" in c.failures, timeout=60_000)
+    assert rv.confirm_box is not None and rv.confirm_box.isVisible(), c.failures
+    assert rv.preview.approved and rv.preview.motions and v.has_layer("plan")
+    assert "plan_ok_sweep" in v.plotter.actors and "plan_bad_sweep" not in v.plotter.actors
+    # the arm is drawn at the robot's joint angles
+    assert v.has_layer("robot") and v.robot_updates > 0
     rv.confirm_button.click()
     qtbot.waitUntil(lambda: rv.progress.value() >= 10 or not rv.busy, timeout=120_000)
     assert rv.busy, (c.failures, rv.state_label.text())
@@ -186,6 +197,7 @@ def test_bedside_flow_to_the_precontact_pose(window, qtbot):
 
     assert rv.move_button.isEnabled()
     rv.move_button.click()
+    qtbot.waitUntil(lambda: rv.confirm_box is not None, timeout=60_000)
     rv.confirm_button.click()
     qtbot.waitUntil(lambda: c.moved_to_precontact or "review" in c.failures, timeout=180_000)
     assert c.moved_to_precontact, c.failures
@@ -196,6 +208,21 @@ def test_bedside_flow_to_the_precontact_pose(window, qtbot):
     events = json.loads((c.session.path / "session.json").read_text()).get("events", [])
     assert any("pre-contact" in e["message"] for e in events), events
     assert "STOP pressed" in c.session.log_file.read_text()
+
+    # File -> Export report: the live session's examination report
+    pdf = tmp_path / "live-report.pdf"
+    window.export_report(pdf)
+    qtbot.waitUntil(lambda: pdf.exists() or "Report failed" in window.statusBar().currentMessage(), timeout=120_000)
+    assert pdf.exists(), window.statusBar().currentMessage()
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "report"))
+    from pdf_pages import pages
+
+    (t1, _), (t2, _) = pages(pdf)
+    assert "operator app, simulated devices" in t1 and "p_S (probe point)" in t1
+    assert "at the pre-contact pose" in t2 and "overall RMS" in t2
 
 
 def devices_envelope_ok(c, T) -> bool:
@@ -342,9 +369,13 @@ def test_new_sweeps_from_the_precontact_pose_retreat_along_the_probe_axis_first(
     box = sw.retreat_box
     assert box is not None and box.isVisible()
     assert "back out" in box.text() and "probe axis" in box.text()
+    # the retreat is drawn before the question: green, approved against the scanned surface
+    actors = window.viewport.plotter.actors
+    assert "plan_ok_lines" in actors and "plan_bad_lines" not in actors
     assert box.defaultButton() is box.button(box.StandardButton.Cancel)
     box.button(box.StandardButton.Cancel).click()
     qtbot.waitUntil(lambda: sw.retreat_box is None, timeout=5000)
+    assert not window.viewport.has_layer("plan")  # not going: the retreat is no longer shown
     assert not sw.busy and "sweeps" not in c.failures
     assert np.linalg.norm(tcp_now(c.devices)[:3, 3] - T_pre[:3, 3]) < 0.001
 

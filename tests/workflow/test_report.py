@@ -16,9 +16,9 @@ def test_method_line_says_how_the_point_was_found():
 
 
 def test_predicted_error_is_shown_or_said_to_be_missing():
-    assert uncertainty_text({"method": "ours", "uncertainty_m": 0.0062}) == "6.2 mm (1 σ, along the skin)"
-    assert uncertainty_text({"method": "paper", "uncertainty_m": None}) == "not predicted by method paper"
-    assert uncertainty_text({"method": "paper"}) == "not predicted by method paper"
+    assert uncertainty_text({"method": "ours", "uncertainty_m": 0.0062}) == "6.2 mm (1 sigma, along the skin)"
+    assert uncertainty_text({"method": "paper", "uncertainty_m": None}) == "not available"
+    assert uncertainty_text({"method": "paper", "uncertainty_m": "x"}) == "not available"
 
 
 def test_pose_rows_in_mm_and_degrees():
@@ -30,6 +30,7 @@ def test_pose_rows_in_mm_and_degrees():
     assert rows["n_S (outward normal)"].endswith("0.0° from +z_B")
     assert rows["template / scale / fitness"] == "male / 1.00 / 0.930"
     assert "pre-contact TCP" in rows and "method" not in rows
+    assert rows["p_S uncertainty"] == "not available"
 
 
 def test_numbers_and_ages_from_files_never_raise():

@@ -28,6 +28,7 @@ from echogui.core.geometry import transform_points
 from echogui.core.planning import DEFAULT_LAYOUT, NOMINAL_T_C_L
 from echogui.core.session import Session
 from echogui.devices.safety import SafetyConfig, SafetyEnvelope
+from echogui.report.pdf import write_report
 from echogui.gui.pages.calibrate import CalibratePage
 from echogui.gui.pages.connect import ConnectPage
 from echogui.gui.pages.estimate import EstimatePage
@@ -37,7 +38,7 @@ from echogui.gui.pages.sweeps import SweepsPage
 from echogui.gui.session_controller import SessionController
 from echogui.gui.settings import SettingsDialog, load_settings, save_settings
 from echogui.gui.status import StatusArea
-from echogui.gui.workers import TaskRunner
+from echogui.gui.workers import Step, TaskRunner
 from echogui.gui.wizard import Wizard
 from echogui.workflow.calibrate import board_points_B
 from echogui.workflow.settings import AppSettings
@@ -138,18 +139,24 @@ class MainWindow(QMainWindow):
         self._export_runner = TaskRunner("export", self)
         self._export_runner.finished.connect(self._on_exported)
         self._export_runner.failed.connect(partial(self.show_error, "Export failed"))
+        # the report in a child process: its off-screen render and matplotlib stay out of the window's
+        self._report_runner = TaskRunner("report", self)
+        self._report_runner.finished.connect(self._on_report_written)
+        self._report_runner.failed.connect(partial(self.show_error, "Report failed"))
 
         c = self.controller
         c.error.connect(self.show_error)
         c.message.connect(self.show_message)
         c.status.connect(self.status_area.update_status)
         c.status.connect(self._on_status)
+        c.robot_pose.connect(self._on_robot_pose)
         c.stop_requested.connect(self.stop_requested)
         c.session_changed.connect(self._on_session_changed)
         c.cloud_changed.connect(self._on_cloud_changed)
         c.devices_changed.connect(self._on_devices_changed)
         self.pages["connect"].open_session_requested.connect(self.open_session_dialog)
         self.pages["review"].export_requested.connect(self.export_dialog)
+        self.pages["review"].report_requested.connect(self.report_dialog)
         self._setup_scene()
         self.resize(1600, 1000)
         self.statusBar().showMessage("Ready. Start with Connect, or File → Open session to review an old one.")
@@ -163,11 +170,13 @@ class MainWindow(QMainWindow):
         self.recent_menu = m.addMenu("Open &recent")
         self.recent_menu.aboutToShow.connect(self._fill_recent)
         self.action_export = QAction("&Export session…", self, triggered=self.export_dialog)
+        self.action_report = QAction("Export &report (PDF)…", self, triggered=self.report_dialog)
         self.action_quit = QAction("&Quit", self, shortcut=QKeySequence.Quit, triggered=self.close)
         m.addAction(self.action_new)
         m.addAction(self.action_open)
         m.addMenu(self.recent_menu)
         m.addAction(self.action_export)
+        m.addAction(self.action_report)
         m.addSeparator()
         m.addAction(self.action_quit)
         t = self.menuBar().addMenu("&Tools")
@@ -224,7 +233,7 @@ class MainWindow(QMainWindow):
         if v is None:
             return
         pts = self.controller.raw_points
-        for layer in ("preprocessed", "aligned_template", "probe", "live"):
+        for layer in ("preprocessed", "aligned_template", "probe", "live", "plan"):
             v.clear_layer(layer)
         if pts is None:
             v.clear_layer("raw")
@@ -239,7 +248,7 @@ class MainWindow(QMainWindow):
             self.status_area.lidar_health = None
             self.status_area.show_disconnected()
             if self.viewport is not None:
-                for layer in ("tcp", "scan_plane", "paths"):
+                for layer in ("tcp", "scan_plane", "paths", "robot", "plan"):
                     self.viewport.clear_layer(layer)
         else:
             self.status_area.lidar_health = d.lidar_health.status_name
@@ -255,6 +264,18 @@ class MainWindow(QMainWindow):
         # before a calibration the scan fan is drawn with the CAD mount (core.planning)
         T_C_L = np.asarray(cal.T_C_L) if cal is not None else NOMINAL_T_C_L
         v.show_tcp(T, T_C_L)
+        if snap.robot.q is not None:
+            v.show_robot(snap.robot.q)
+
+    @Slot(object)
+    def _on_robot_pose(self, pose) -> None:
+        """The arm and the TCP frame at the pose rate (20 Hz while it moves)."""
+        v = self.viewport
+        if v is None:
+            return
+        cal = self.controller.calibration
+        v.show_tcp(pose.T_B_C, np.asarray(cal.T_C_L) if cal is not None else NOMINAL_T_C_L)
+        v.show_robot(pose.q)
 
     # --- sessions ------------------------------------------------------------------------
     @Slot()
@@ -263,7 +284,7 @@ class MainWindow(QMainWindow):
         if self.viewport is not None:
             # what the previous examination drew does not belong to this one
             for layer in ("paths", "live", "calibration_lines", "marker", "preprocessed", "aligned_template",
-                          "probe"):
+                          "probe", "plan"):
                 self.viewport.clear_layer(layer)
             cap, cal = self.controller.calibration_capture, self.controller.calibration
             if cap is not None and cal is not None:
@@ -336,6 +357,32 @@ class MainWindow(QMainWindow):
     @Slot(object)
     def _on_exported(self, dest) -> None:
         self.show_message(f"Session exported to {dest}")
+
+    @Slot()
+    def report_dialog(self) -> None:
+        s = self.controller.session
+        if s is None:
+            self.show_error("No report to make", "Open or record a session first.")
+            return
+        default = str(Path.home() / f"echogui-report-{s.path.name}.pdf")
+        dest, _ = QFileDialog.getSaveFileName(self, "Export the examination report", default, "PDF (*.pdf)")
+        if dest:
+            self.export_report(dest)
+
+    def export_report(self, dest: str | Path) -> None:
+        """Write the session's examination report (`echogui.report`) to `dest`, in the background."""
+        s = self.controller.session
+        if s is None or self._report_runner.running:
+            return
+        dest = Path(dest)
+        if dest.suffix.lower() != ".pdf":
+            dest = dest.with_suffix(".pdf")
+        self.statusBar().showMessage("Writing the examination report…")
+        self._report_runner.start(Step(write_report, str(s.path), str(dest), in_child=True))
+
+    @Slot(object)
+    def _on_report_written(self, dest) -> None:
+        self.show_message(f"Examination report written to {dest}")
 
     # --- settings ------------------------------------------------------------------------
     @Slot()
@@ -428,6 +475,7 @@ class MainWindow(QMainWindow):
         for p in self.pages.values():
             p.shutdown()
         self._export_runner.wait()
+        self._report_runner.wait()
         self.controller.shutdown()
         if self.controller.estimator is not None:
             self.controller.estimator.close()

@@ -97,6 +97,8 @@ def run_exam(session: Session, options: ExamOptions = ExamOptions(), *, progress
             devices.close()
     finally:
         estimator.close()
+        # the steps' wall times, for the examination report (`echogui session report`)
+        exam.save("event", lambda s: s.log_event("examination steps", timings_s=dict(timings)))
         exam.detach_log()
     return ExamReport(session.path, float(exam.calibration.overall_rms_m), len(exam.raw_cloud.points),
                       bool(exam.pose["converged"]), exam.moved_to_precontact, exam.pose, timings)

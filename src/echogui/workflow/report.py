@@ -52,6 +52,16 @@ def method_text(pose: dict) -> str:
     fitted; for the atlas methods the best atlas; the method's name alone otherwise."""
     info = pose.get("registration_info") or {}
     method = pose.get("method") or ""
+    if method == "manual":
+        m = pose.get("manual") or {}
+        text = "Method manual: target picked by the operator on the scan"
+        if "pick_to_scan_m" in m:
+            text += f" (nearest scan point {number(1000 * m['pick_to_scan_m'], 1)} mm from the click)"
+        prev = pose.get("replaced_estimate")
+        if isinstance(prev, dict) and prev.get("method"):
+            state = "converged" if prev.get("converged") else f"not converged: {prev.get('reason') or '?'}"
+            text += f"; replaces the {prev['method']} estimate ({state})"
+        return text
     if not isinstance(info, dict):
         return f"Method {method}" if method else ""
     sm = info.get("shape_model")
@@ -61,14 +71,6 @@ def method_text(pose: dict) -> str:
     if "best_atlas" in info:
         return f"Method {method}: best atlas {info['best_atlas']}"
     return f"Method {method}" if method else ""
-
-
-def uncertainty_text(pose: dict) -> str:
-    """The predicted error in words: what `converged` promises rests on it."""
-    u = pose.get("uncertainty_m")
-    if u is None or not np.isfinite(float(u)):
-        return f"not predicted by method {pose.get('method') or '?'}"
-    return f"{number(1000 * float(u), 1)} mm (1 σ, along the skin)"
 
 
 def pose_rows(pose: dict, T_pre: np.ndarray | None) -> list[tuple[str, str]]:
@@ -81,6 +83,7 @@ def pose_rows(pose: dict, T_pre: np.ndarray | None) -> list[tuple[str, str]]:
     tilt = np.rad2deg(np.arccos(np.clip(n[2] / (np.linalg.norm(n) or 1), -1, 1)))
     rows = [
         ("p_S (probe point)", f"x {p[0]:.1f}  y {p[1]:.1f}  z {p[2]:.1f} mm"),
+        ("p_S uncertainty", uncertainty_text(pose)),
         ("n_S (outward normal)", f"({n[0]:.3f}, {n[1]:.3f}, {n[2]:.3f}) — {tilt:.1f}° from +z_B"),
         ("probe orientation", f"rotvec ({rv[0]:.1f}, {rv[1]:.1f}, {rv[2]:.1f})°; roll/pitch/yaw "
                               f"({rpy[0]:.1f}, {rpy[1]:.1f}, {rpy[2]:.1f})°"),
@@ -91,7 +94,19 @@ def pose_rows(pose: dict, T_pre: np.ndarray | None) -> list[tuple[str, str]]:
     how = method_text(pose)
     if how:
         rows.append(("method", how.removeprefix("Method ")))
-    rows.append(("predicted error", uncertainty_text(pose)))
-    rows.append(("template / scale / fitness",
-                 f"{pose.get('template')} / {number(pose.get('scale'), 2)} / {number(pose.get('fitness'), 3)}"))
+    if pose.get("template") is not None or pose.get("method") != "manual":
+        rows.append(("template / scale / fitness",
+                     f"{pose.get('template')} / {number(pose.get('scale'), 2)} / {number(pose.get('fitness'), 3)}"))
     return rows
+
+
+def uncertainty_text(pose: dict) -> str:
+    """The predicted 1-sigma error of p_S along the skin (POSE.json `uncertainty_m`: what
+    `converged` rests on), in mm, or 'not available' (a method that predicts none, an older
+    estimate, or a target picked by hand)."""
+    u = pose.get("uncertainty_m")
+    try:
+        u = float(u)
+    except (TypeError, ValueError):
+        return "not available"
+    return f"{1000 * u:.1f} mm (1 sigma, along the skin)" if np.isfinite(u) else "not available"
