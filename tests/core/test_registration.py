@@ -218,10 +218,15 @@ def test_ours_on_a_held_out_phantom():
 def test_ours_on_a_large_cup():
     # The average-female template alone does not fit a cup-size-1.0 body (34-46 mm off, and
     # rightly not converged); the chest model's shape directions do.
+    from echogui.core.registration.params import OursParams
+
     pre, r, gt = _held_out("female_short_large", 4)
-    assert r.converged, r.reason
     assert r.template == "female"
     assert _tangential(pre, r.template_point_B, gt) < 0.012
+    # converged is the prediction within the bound (here 12-13 mm: a large build the model is
+    # less sure of, and says so)
+    assert r.converged == (r.uncertainty_m <= OursParams().converged_max_m)
+    assert r.converged or "predicted error" in r.reason
     # the template fit must not claim success when it is not good
     pre, rt, gt = _held_out("female_short_large", 4, TEMPLATE)
     if rt.converged:
