@@ -1,14 +1,37 @@
 """Calibration accuracy, uncertainty coverage, residual level and speed on synthetic captures.
 
-    .venv/bin/python benchmarks/calibration.py [--captures 20] [--poses 20] [--revolutions 5]
+    .venv/bin/python benchmarks/calibration.py [--captures 20] [--scenario both|present|clutter]
 
-Each capture: a 600 x 900 mm board, 20 planned poses (tilts +-30 deg about two axes, yaw,
-heights 0.25-0.5 m), 5 revolutions per pose, the C1 noise model of rplidar-c1.md. Even
-captures use the nominal mount, odd ones a random extrinsic (any rotation, 2-15 cm
-offset); the solver never gets a guess. Prints one row per capture and a summary against
-the targets: translation/rotation error, 3-sigma coverage per axis (>= 19/20), overall RMS
-within 15 % of what the noise model predicts at the geometry used, and solve time
-(initialisation + robust fit + covariance, median <= 0.5 s).
+Two scenarios, 20 seeded captures each, printed one after the other and then side by side:
+
+*present*: a 600 x 900 mm board, 20 planned poses (tilts +-30 deg about two axes, yaw,
+heights 0.25-0.5 m), 10 revolutions per pose, the C1 noise model of rplidar-c1.md, the
+analytic ray cast of `core.calibration.synth` (board and a floor far below). Even captures
+use the nominal mount, odd ones a random extrinsic (any rotation, 2-15 cm offset); the
+solver never gets a guess. Targets: translation/rotation error, 3-sigma coverage per axis
+(>= 19/20), overall RMS within 15 % of what the noise model predicts at the geometry used,
+solve time (initialisation + robust fit + covariance, median <= 0.5 s).
+
+*clutter* (issue 11): the simulated work cell of `devices.sim` (Open3D ray casting, the C1
+model with mixed pixels at depth edges): the board leans 10 deg on a side table larger than
+it, so the table top and the floor share the sector; 20 poses taught by hand
+(`capture.taught_calibration_poses`: LiDAR 0.25-0.60 m above the board, tool roll/pitch
+within +-25 deg, yaw +-45 deg, >= 60 % of the sector's returns on the board), 5 revolutions
+a pose, a true mount misaligned by up to 3 deg / 6 mm from the nominal. Each capture is also
+solved by the *oracle*: the same estimator on exactly the board's returns (the simulator's
+per-sample truth: the board's front face, no mixed pixels, no outliers), the best any sample
+selection can do; and by the RANSAC lines alone (`select_rounds=0`, the method before).
+Targets: median <= 0.6 mm / 0.05 deg, worst <= 1.0 mm / 0.1 deg, true error inside 3 sigma
+in >= 19/20, median within 1.2x the oracle's.
+
+Measured (2 cores, shared machine; see the final report of issue 11 for the commands):
+- clutter, 5 revolutions: ours median 0.74 mm / 0.038 deg, the oracle 0.76 mm / 0.042 deg,
+  the lines alone 0.83 mm / 0.059 deg; ours is 0.12 mm / 0.012 deg (median) from the oracle
+  fit, the lines alone 0.45 mm / 0.027 deg. The absolute targets are below what the oracle
+  reaches on this pose design: with roll/pitch within +-25 deg the translation along the
+  probe is the weak direction (1-sigma ~0.9 mm at 5 revolutions), so no selection of these
+  returns can give a 0.6 mm median; the issue's own oracle figures (0.66, 0.81 mm) agree.
+- present: median 0.40 mm / 0.044 deg before and after the selection.
 """
 
 from __future__ import annotations
@@ -20,16 +43,18 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from echogui.core.calibration import CalibrationParams, calibrate, synth
-from echogui.core.calibration.lines import fit_all_lines
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--captures", type=int, default=20)
     ap.add_argument("--poses", type=int, default=20)
+    ap.add_argument("--scenario", choices=("both", "present", "clutter"), default="both")
     # 10 revolutions (1 s) per pose: at 5 the true 1-sigma is ~0.5 mm on two axes, so the
     # median-error target of 0.5 mm needs the longer dwell (measured: 0.56 mm at 5, 0.40 at 10).
     ap.add_argument("--revolutions", type=int, default=10)
+    ap.add_argument("--clutter-revolutions", type=float, default=5.0,
+                    help="revolutions per pose in the clutter scenario (issue 11: 5)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--refine", choices=("range", "plane"), default="range")
     ap.add_argument("--covariance", choices=("sandwich", "gauss-newton"), default="sandwich")
@@ -39,8 +64,40 @@ def main() -> None:
     args = ap.parse_args()
     if args.fixed_geometry:
         return fixed_geometry(args)
-    noise = synth.NoiseModel()
     params = CalibrationParams(refine=args.refine, covariance=args.covariance)
+    summaries = {}
+    if args.scenario in ("both", "present"):
+        summaries["present"] = present(args, params)
+    if args.scenario in ("both", "clutter"):
+        summaries["clutter"] = clutter(args, params)
+    print()
+    print("side by side (median / max over the captures; targets: present no regression from "
+          "0.40 mm / 0.044 deg; clutter median <= 0.6 mm / 0.05 deg, max <= 1.0 mm / 0.1 deg, "
+          ">= 19/20 inside 3 sigma, median <= 1.2 x oracle)")
+    print(f"{'scenario':<22} {'dt med mm':>9} {'dt max':>7} {'dR med deg':>10} {'dR max':>7} {'in 3s':>6}")
+    for name, sm in summaries.items():
+        for label, r in sm.items():
+            inside = "" if r.get("inside") is None else f"{r['inside']}/{r['n']}"
+            print(f"{name + ' ' + label:<22} {np.median(r['dt']):9.3f} {np.max(r['dt']):7.3f} "
+                  f"{np.median(r['dR']):10.4f} {np.max(r['dR']):7.4f} {inside:>6}")
+
+
+def _errors(T: np.ndarray, T_true: np.ndarray):
+    """(|dt| mm, |dR| deg, dR rotation vector about {C} (rad), dt (m))."""
+    dR = Rotation.from_matrix(T[:3, :3] @ T_true[:3, :3].T).as_rotvec()
+    dt = T[:3, 3] - T_true[:3, 3]
+    return np.linalg.norm(dt) * 1e3, np.degrees(np.linalg.norm(dR)), dR, dt
+
+
+def _z(res, T_true) -> np.ndarray:
+    _, _, dR, dt = _errors(res.T_C_L, T_true)
+    return np.concatenate([np.degrees(dR) / res.sigma_rotation_deg, dt / res.sigma_translation_m])
+
+
+def present(args, params) -> dict:
+    print("present scenario: synthetic board and floor, planned poses, "
+          f"{args.revolutions} revolutions a pose")
+    noise = synth.NoiseModel()
     rows = []
     print(f"{'#':>2} {'mount':>7} {'|dt| mm':>8} {'|dR| deg':>8} {'max|z|':>6} {'rms mm':>7} "
           f"{'exp mm':>7} {'ratio':>6} {'solve s':>7} {'cpu s':>6} {'total s':>7} {'starts':>6}")
@@ -52,19 +109,15 @@ def main() -> None:
         c0 = time.process_time()
         res = calibrate(cap, params)
         cpu = time.process_time() - c0
-        dR = Rotation.from_matrix(res.T_C_L[:3, :3] @ T_true[:3, :3].T).as_rotvec()  # about {C}
-        dt = res.translation_m - T_true[:3, 3]
-        z = np.concatenate([np.degrees(dR) / res.sigma_rotation_deg, dt / res.sigma_translation_m])
+        dt_mm, dR_deg, _, _ = _errors(res.T_C_L, T_true)
+        z = _z(res, T_true)
         used = np.zeros(cap["range_m"].size, bool)
-        for ln in fit_all_lines(cap, params):
-            if ln.ok and res.pose_used[ln.pose]:
-                used[ln.sample_index] = True
+        used[res.residual_sample] = True
         expected = synth.expected_residual_rms(cap, noise, used)
         solve_s = res.timings["init_s"] + res.timings["solve_s"]
-        rows.append(dict(dt=np.linalg.norm(dt) * 1e3, dR=np.degrees(np.linalg.norm(dR)), z=z,
-                         rms=res.overall_rms_m * 1e3, exp=expected * 1e3, solve=solve_s, cpu=cpu,
-                         total=res.timings["total_s"], sig_t=res.sigma_translation_m * 1e3,
-                         sig_r=res.sigma_rotation_deg))
+        rows.append(dict(dt=dt_mm, dR=dR_deg, z=z, rms=res.overall_rms_m * 1e3, exp=expected * 1e3,
+                         solve=solve_s, cpu=cpu, total=res.timings["total_s"],
+                         sig_t=res.sigma_translation_m * 1e3, sig_r=res.sigma_rotation_deg))
         r = rows[-1]
         print(f"{i:>2} {'nominal' if i % 2 == 0 else 'random':>7} {r['dt']:8.3f} {r['dR']:8.4f} "
               f"{np.max(np.abs(z)):6.2f} {r['rms']:7.3f} {r['exp']:7.3f} {r['rms'] / r['exp']:6.3f} "
@@ -89,6 +142,87 @@ def main() -> None:
     print(f"solve time          median {np.median(solve):.3f} s, max {solve.max():.3f} s wall "
           f"(init + fit + covariance; target median <= 0.5 s); whole calibrate() CPU median "
           f"{np.median(cpu):.3f} s")
+    return {"ours": {"dt": dt, "dR": dR, "inside": inside, "n": n}}
+
+
+def oracle_fit(capture: dict, truth: dict, params) -> np.ndarray:
+    """The estimator on exactly the board's returns (the simulator's per-sample truth) in the
+    sector, started at the true extrinsic: -> T_C_L."""
+    from echogui.core.calibration import solver as S
+    from echogui.core.geometry import make_T, polar_to_lidar_points, sector_mask, valid_return_mask
+
+    st = truth["sample_truth"]
+    keep = (sector_mask(capture["angle_deg"], *params.sector_deg)
+            & valid_return_mask(capture["range_m"], params.min_range_m, params.max_range_m)
+            & st["on_board"] & ~st["mixed"] & ~st["outlier"])
+    tcp = capture["tcp_poses"]
+    sets = [polar_to_lidar_points(capture["angle_deg"][keep & (capture["pose_index"] == k)],
+                                  capture["range_m"][keep & (capture["pose_index"] == k)]) for k in range(len(tcp))]
+    prob = S.Problem.build(tcp, sets)
+    T0 = np.asarray(truth["T_C_L"], dtype=float)
+    sol = S.solve(prob, S.start_from_rotation(T0[:3, :3], prob, T0[:3, 3]), params.f_scale_m, xtol=1e-6)
+    if params.refine == "range":
+        sol = S.solve(prob, sol.x, params.f_scale_m, mode="range")
+    R, t, *_ = S.unpack(sol.x)
+    return make_T(R, t)
+
+
+def clutter(args, params) -> dict:
+    from dataclasses import replace
+
+    from echogui.devices.sim import capture as simcap
+    from echogui.devices.sim import mount
+
+    print(f"\nclutter scenario: board leaning 10 deg on a side table, table top and floor in view, "
+          f"taught poses, {args.clutter_revolutions:g} revolutions a pose")
+    print(f"{'#':>2} {'ours mm':>8} {'deg':>7} {'oracle mm':>9} {'deg':>7} {'lines mm':>8} {'deg':>7} "
+          f"{'vs orc mm':>9} {'deg':>7} {'max|z|':>6} {'aside %':>7} {'poses':>5} {'cpu s':>6}")
+    lines_only = replace(params, select_rounds=0)
+    out = {k: {"dt": [], "dR": []} for k in ("ours", "oracle", "lines only")}
+    inside = {"ours": 0, "lines only": 0}
+    vs = []
+    for i in range(args.captures):
+        rng = np.random.default_rng([args.seed, 11, i])
+        T_true = mount.true_T_C_L(rng.uniform(-3.0, 3.0, 3), rng.uniform(-0.006, 0.006, 3))
+        opts = simcap.SimOptions(phantom=None, seed=1000 + i, board_lean_deg=10.0, pose_design="taught",
+                                 n_poses=args.poses, revolutions=args.clutter_revolutions, T_C_L_true=T_true)
+        cap, truth = simcap.simulate_calibration(opts)
+        c0 = time.process_time()
+        res = calibrate(cap, params)
+        cpu = time.process_time() - c0
+        res0 = calibrate(cap, lines_only)
+        T_orc = oracle_fit(cap, truth, params)
+        row = {"ours": _errors(res.T_C_L, T_true), "oracle": _errors(T_orc, T_true),
+               "lines only": _errors(res0.T_C_L, T_true)}
+        for k, e in row.items():
+            out[k]["dt"].append(e[0])
+            out[k]["dR"].append(e[1])
+        z = _z(res, T_true)
+        inside["ours"] += int(np.all(np.abs(z) <= 3.0))
+        inside["lines only"] += int(np.all(np.abs(_z(res0, T_true)) <= 3.0))
+        d_orc = _errors(res.T_C_L, T_orc)
+        vs.append(d_orc[:2])
+        sel = [s for s in res.sample_selection if s]
+        aside = sum(s["other_surfaces"] + s["edge"] for s in sel) / max(sum(s["sector_returns"] for s in sel), 1)
+        print(f"{i:>2} {row['ours'][0]:8.3f} {row['ours'][1]:7.4f} {row['oracle'][0]:9.3f} {row['oracle'][1]:7.4f} "
+              f"{row['lines only'][0]:8.3f} {row['lines only'][1]:7.4f} {d_orc[0]:9.3f} {d_orc[1]:7.4f} "
+              f"{np.max(np.abs(z)):6.2f} {100 * aside:7.1f} {len(res.clutter_poses()):>5} {cpu:6.2f}")
+    n = args.captures
+    vs = np.array(vs)
+    print()
+    for k, r in out.items():
+        dt, dR = np.array(r["dt"]), np.array(r["dR"])
+        extra = f", inside 3 sigma {inside[k]}/{n}" if k in inside else ""
+        print(f"{k:<10} translation median {np.median(dt):.3f} mm, max {dt.max():.3f} mm; rotation median "
+              f"{np.median(dR):.4f} deg, max {dR.max():.4f} deg{extra}")
+    o_t, o_r = np.median(out["oracle"]["dt"]), np.median(out["oracle"]["dR"])
+    print(f"ours / oracle (medians): translation {np.median(out['ours']['dt']) / o_t:.2f}, rotation "
+          f"{np.median(out['ours']['dR']) / o_r:.2f} (target <= 1.2); lines only "
+          f"{np.median(out['lines only']['dt']) / o_t:.2f}, {np.median(out['lines only']['dR']) / o_r:.2f}")
+    print(f"ours from the oracle fit: median {np.median(vs[:, 0]):.3f} mm / {np.median(vs[:, 1]):.4f} deg, "
+          f"max {vs[:, 0].max():.3f} mm / {vs[:, 1].max():.4f} deg (what the clutter still costs)")
+    return {k: {"dt": np.array(r["dt"]), "dR": np.array(r["dR"]), "inside": inside.get(k), "n": n}
+            for k, r in out.items()}
 
 
 def fixed_geometry(args) -> None:

@@ -55,15 +55,24 @@ def describe_axis(a: np.ndarray, frame: str = "C") -> str:
     return f"({a[0]:+.2f}, {a[1]:+.2f}, {a[2]:+.2f}) in {{{frame}}} (nearest {near})"
 
 
+def pairwise_rotation_deg(R: np.ndarray) -> np.ndarray:
+    """(K,K) angles (deg) between rotations (K,3,3): arccos((trace(R_j^T R_i) - 1) / 2), all
+    at once (the calibration's rounds ask for it repeatedly; one scipy Rotation per pair
+    cost ~0.2 s for 20 poses)."""
+    tr = np.einsum("iab,jab->ij", R, R)
+    return np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
+
+
 def distinct_poses(T: np.ndarray, rot_tol_deg: float, trans_tol_m: float) -> np.ndarray:
     """Representative index of each pose's cluster (greedy, in order)."""
     rep = np.arange(len(T))
+    ang = pairwise_rotation_deg(T[:, :3, :3])
+    dist = np.linalg.norm(T[:, None, :3, 3] - T[None, :, :3, 3], axis=2)
     for i in range(len(T)):
         for j in range(i):
             if rep[j] != j:
                 continue
-            dR = Rotation.from_matrix(T[j, :3, :3].T @ T[i, :3, :3]).magnitude()
-            if np.degrees(dR) <= rot_tol_deg and np.linalg.norm(T[i, :3, 3] - T[j, :3, 3]) <= trans_tol_m:
+            if ang[i, j] <= rot_tol_deg and dist[i, j] <= trans_tol_m:
                 rep[i] = j
                 break
     return rep

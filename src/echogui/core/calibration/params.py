@@ -24,6 +24,59 @@ class CalibrationParams:
     min_line_inliers: int = 30
     min_line_fraction: float = 0.30
     max_line_rms_m: float = 0.006
+    # --- board returns by their consistency with the one board plane (selection.py)
+    # Rounds of select -> solve after the first solve on the RANSAC lines (0: the lines
+    # alone, as before). Three: the selection barely changes after the second.
+    select_rounds: int = 3
+    # Band around the plane in robust sigmas (MAD) of the pose's range residual. 4, not 3:
+    # the C1's sigma grows with range (2 mm + 0.2 %), so a pose's far returns sit at up to
+    # 1.5x its median sigma; at 3 the band cut their tails and cost the clean scenario 5-10 %
+    # (benchmarks/calibration.py); what 4 lets in of a table is for the tests below.
+    select_sigma: float = 4.0
+    select_min_scale_m: float = 0.0005
+    # Other surfaces: planes in {B} seen clearly by >= 2 poses with `select_min_plane_returns`
+    # each (fewer is a chance alignment of outliers and mixed pixels), then lines in one
+    # pose with `select_min_surface_returns` (~3 deg of the sector at 5 revolutions), at most
+    # `select_max_surfaces` of each, sought up to `select_surface_margin_deg` beyond the
+    # sector's ends. A line within `select_min_surface_angle_deg` of the board's is parallel
+    # to it (never inside its band).
+    select_use_surfaces: bool = True
+    select_min_plane_returns: int = 20
+    select_min_surface_returns: int = 20
+    select_max_surfaces: int = 4
+    select_surface_margin_deg: float = 10.0
+    select_min_surface_angle_deg: float = 3.0
+    select_plane_iterations: int = 300
+    # A board return is confused with another surface only near that surface's own returns:
+    # a surface beyond the table (the bed top, 0.2 m from the board and 4 cm above the
+    # table) must not cut a strip out of the board where its plane would cross it. (At a
+    # fold, below, the table's side is the table's however far its clear returns are.)
+    select_surface_reach_m: float = 0.10
+    # A fold (the board resting on a table): along the board's stretch of the two planes'
+    # line, the board's returns within `select_fold_reach_m` of it on one side, the table's
+    # clear returns on the other (a share of `select_fold_purity` each). Then the band is
+    # the table's on its side, the board's on the board's beyond `select_fold_margin_m`
+    # (range noise moves a return by ~3 mm, the estimate's error a little more). Without it
+    # a scan crossing the fold obliquely lost up to a quarter of its board returns, those at
+    # the line's end, where they weigh most.
+    select_fold_reach_m: float = 0.30
+    select_fold_purity: float = 0.95
+    select_fold_margin_m: float = 0.010
+    # Local fit: a line through e(angle) over +-`select_window_deg` of board returns (all
+    # revolutions) must stay within `select_local_sigma` standard errors and
+    # `select_local_floor_m` of zero, in offset and in tilt over the window. It catches what
+    # no surface model did: a fold crossed obliquely, the board's thickness step onto the
+    # table, a warped board. The floor keeps a sensor's own slow range bias (incidence,
+    # reflectivity; ~1 mm) from removing board returns once many revolutions average noise.
+    select_local_sigma: float = 4.0
+    select_window_deg: float = 2.0
+    select_local_floor_m: float = 0.001
+    # Mixed pixels: a footprint straddling the board's edge returns a range between the two
+    # surfaces. rplidar-c1.md gives no beam width (the simulator's is 0.6 deg, samples are
+    # 0.72 deg apart); 0.5 deg from where the board ends covers a beam up to 1 deg wide. A
+    # wider margin costs the line ends, which carry most of each line's direction (1.0 deg:
+    # 40 % further from the oracle fit in the clutter benchmark).
+    edge_margin_deg: float = 0.5
     # --- robust solve
     # Cauchy scale: about 2 sigma of the point noise, where Cauchy keeps ~90 % efficiency
     # on Gaussian noise yet all but ignores the 60 mm outliers.

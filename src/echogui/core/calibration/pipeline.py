@@ -8,7 +8,11 @@
    point-to-plane residual, then (refine="range") the range residual. Poses whose
    point-to-plane RMS stands far above the others are removed as outlier poses (stage
    "plane": a line that is not on the board) and the fit is repeated.
-5. Covariance and singular values at the solution; an ill-conditioned fit is refused.
+5. The board's returns re-chosen by their consistency with the one fitted plane (see
+   `selection`: the band around the plane, other surfaces set aside where they meet it,
+   the board's edges trimmed), then solved again, `select_rounds` times; a pose whose line
+   was set aside may come back when enough of its returns lie on the plane.
+6. Covariance and singular values at the solution; an ill-conditioned fit is refused.
 """
 
 from __future__ import annotations
@@ -21,10 +25,11 @@ from scipy.spatial.transform import Rotation
 
 from echogui.core.calibration import solver as S
 from echogui.core.calibration.diversity import (axis_spread_deg, check_pose_diversity,
-                                                jacobian_findings)
+                                                jacobian_findings, pairwise_rotation_deg)
 from echogui.core.calibration.lines import PoseLine, fit_all_lines
 from echogui.core.calibration.params import CalibrationParams
 from echogui.core.calibration.result import CalibrationResult, utc_now
+from echogui.core.calibration.selection import PoseSelection, select_all
 from echogui.core.errors import DegenerateCalibrationError, InputError
 from echogui.core.geometry import make_T
 
@@ -95,13 +100,14 @@ def _spread_order(group: Rotation) -> list[int]:
     start always lies in a different region of SO(3) than the ones tried."""
     mats = group.as_matrix()
     n = len(mats)
-    ident = int(np.argmin([Rotation.from_matrix(m).magnitude() for m in mats]))
+    ang = pairwise_rotation_deg(mats)
+    ident = int(np.argmin(np.degrees(np.arccos(np.clip((np.trace(mats, axis1=1, axis2=2) - 1) / 2, -1, 1)))))
     order = [ident]
-    dist = np.array([Rotation.from_matrix(mats[ident].T @ m).magnitude() for m in mats])
+    dist = ang[ident].copy()
     while len(order) < n:
         j = int(np.argmax(np.where(np.isin(np.arange(n), order), -1.0, dist)))
         order.append(j)
-        dist = np.minimum(dist, [Rotation.from_matrix(mats[j].T @ m).magnitude() for m in mats])
+        dist = np.minimum(dist, ang[j])
     return order
 
 
@@ -109,6 +115,71 @@ def _per_pose_rms(r: np.ndarray, pose: np.ndarray, K: int) -> np.ndarray:
     cnt = np.bincount(pose, minlength=K)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.sqrt(np.bincount(pose, r**2, minlength=K) / cnt)
+
+
+def _solve_both(prob: S.Problem, xi: np.ndarray, params: CalibrationParams, step: str = "full"):
+    """-> (solution, nfev). "full": the paper's objective, then (refine="range") the range
+    residual; when the refinement follows, the first solve only needs to bring the estimate
+    into the refinement's (narrow) basin. "seed": only that first solve (its solution seeds
+    the selection rounds). "refine": xi is already in the basin (a solution on nearly the
+    same returns), so only the refinement runs."""
+    ranged = params.refine == "range"
+    if step == "refine" and ranged:
+        sol = S.solve(prob, xi, params.f_scale_m, mode="range")
+        return sol, sol.nfev
+    sol = S.solve(prob, xi, params.f_scale_m, xtol=1e-6 if ranged else 1e-10)
+    nfev = sol.nfev
+    if ranged and step == "full":
+        sol = S.solve(prob, sol.x, params.f_scale_m, mode="range")
+        nfev += sol.nfev
+    return sol, nfev
+
+
+def _plane_outliers(rms: np.ndarray, params: CalibrationParams):
+    limit = max(params.outlier_pose_factor * float(np.median(rms)), params.outlier_pose_min_rms_m)
+    return np.flatnonzero(rms > limit), limit
+
+
+def _plane_reason(rms_m: float, limit_m: float, params: CalibrationParams, what: str = "board line") -> str:
+    return (f"its {what} sits {1e3 * rms_m:.2f} mm RMS off the fitted plane, over "
+            f"{1e3 * limit_m:.2f} mm ({params.outlier_pose_factor:g} x the median pose): not "
+            "the board (another surface in the sector) or a wrong robot pose")
+
+
+def _select_rounds(capture, tcp, xi, lines, params, check_used):
+    """Step 5: select -> solve rounds from the solution xi on the lines. -> (xi, used,
+    selections, excluded {pose: reason}, sol, prob, nfev, report, other surfaces)."""
+    pool = [ln.pose for ln in lines if ln.n_sector >= params.min_line_inliers]
+    excluded: dict[int, str] = {}
+    scales: dict[int, float] = {}
+    nfev = 0
+    sol = prob = report = None
+    used: list[int] = []
+    sel: dict[int, PoseSelection] = {}
+    prev = None
+    rounds = params.select_rounds + params.max_outlier_rounds
+    for round_ in range(rounds):
+        R, t, _, _, n, d = S.unpack(xi)
+        sel, planes = select_all(capture, tcp, make_T(R, t), n, d, [k for k in pool if k not in excluded],
+                                 scales, params)
+        scales = {k: s.scale_m for k, s in sel.items()}
+        used = [k for k in sel if sel[k].n_used >= params.min_line_inliers]
+        report = check_used("returns on the board plane", used)
+        prob = S.Problem.build(tcp[used], [sel[k].points_L for k in used])
+        sol, nf = _solve_both(prob, xi, params, "refine")
+        nfev += nf
+        xi = sol.x
+        rms = _per_pose_rms(S.residuals(xi, prob), prob.pose, len(used))
+        bad, limit = _plane_outliers(rms, params)
+        signature = tuple(np.concatenate([sel[k].sample_index for k in used]).tolist())
+        if round_ + 1 == rounds or (bad.size == 0 and (signature == prev or round_ + 1 >= params.select_rounds)):
+            break
+        for i in bad:
+            excluded[used[i]] = _plane_reason(rms[i], limit, params, "board returns")
+        prev = signature if bad.size == 0 else None
+    surfaces = [{"normal_B": sf.n.tolist(), "offset_m": float(sf.d), "poses": sf.n_poses,
+                 "fold": sf.fold is not None} for sf in planes]
+    return xi, used, sel, excluded, sol, prob, nfev, report, surfaces
 
 
 def _refuse(report_or_findings, prefix: str = "") -> DegenerateCalibrationError:
@@ -142,11 +213,19 @@ def calibrate(capture: dict, params: CalibrationParams | None = None,
     if not used:
         raise InputError("no pose gave a usable board line: " + lines[0].reason)
 
-    def check_used(stage: str):
-        rep = check_pose_diversity(tcp[used], params, nominal)
+    checked: dict = {tuple(range(K)): pre}
+
+    def check_used(stage: str, poses=None):
+        poses = used if poses is None else poses
+        key = tuple(poses)
+        if key in checked:  # the select rounds ask again for the same poses
+            return checked[key]
+        rep = check_pose_diversity(tcp[poses], params, nominal)
+        checked[key] = rep
         if not rep.ok:
-            raise _refuse(rep, f"after setting aside {len(outliers)} pose(s) whose {stage} failed "
-                               f"({', '.join(str(o['pose']) for o in outliers)}): ")
+            aside = [k for k in range(K) if k not in set(poses)]
+            raise _refuse(rep, f"after setting aside {len(aside)} pose(s) whose {stage} failed "
+                               f"({', '.join(str(k) for k in aside)}): ")
         return rep
 
     report = check_used("board line") if outliers else pre
@@ -159,26 +238,26 @@ def calibrate(capture: dict, params: CalibrationParams | None = None,
         nfev = 0
         for round_ in range(params.max_outlier_rounds + 1):
             prob = S.Problem.build(tcp[used], [lines[k].points_L for k in used])
-            # The paper's objective; when the range refinement follows, it only needs to
-            # bring the estimate into the refinement's (narrow) basin.
-            sol = S.solve(prob, xi, params.f_scale_m, xtol=1e-6 if params.refine == "range" else 1e-10)
-            nfev += sol.nfev
-            if params.refine == "range":
-                sol = S.solve(prob, sol.x, params.f_scale_m, mode="range")
-                nfev += sol.nfev
+            # With the selection to follow, the lines' solution only seeds it.
+            sol, nf = _solve_both(prob, xi, params, "seed" if params.select_rounds else "full")
+            nfev += nf
             xi = sol.x
             rms = _per_pose_rms(S.residuals(xi, prob), prob.pose, len(used))
-            limit = max(params.outlier_pose_factor * float(np.median(rms)), params.outlier_pose_min_rms_m)
-            bad = np.flatnonzero(rms > limit)
+            bad, limit = _plane_outliers(rms, params)
             if bad.size == 0 or round_ == params.max_outlier_rounds:
                 break
             for i in bad:
-                outliers.append({"pose": used[i], "stage": "plane", "reason": (
-                    f"its board line sits {1e3 * rms[i]:.2f} mm RMS off the fitted plane, over "
-                    f"{1e3 * limit:.2f} mm ({params.outlier_pose_factor:g} x the median pose): not "
-                    "the board (another surface in the sector) or a wrong robot pose")})
+                outliers.append({"pose": used[i], "stage": "plane",
+                                 "reason": _plane_reason(rms[i], limit, params)})
             used = [k for i, k in enumerate(used) if i not in set(bad.tolist())]
             report = check_used("line or fit")
+        selections: dict[int, PoseSelection] = {}
+        surfaces: list[dict] = []
+        if params.select_rounds > 0:
+            xi, used, selections, excluded, sol, prob, nf, report, surfaces = _select_rounds(
+                capture, tcp, xi, lines, params, check_used)
+            nfev += nf
+            outliers = _final_outliers(lines, used, selections, excluded, outliers, params)
         cov9, sv, weak = S.covariance(xi, prob, params.f_scale_m, params.refine, params.covariance)
         t_solve = time.perf_counter() - t0
 
@@ -210,17 +289,27 @@ def calibrate(capture: dict, params: CalibrationParams | None = None,
     if post:
         raise _refuse("; ".join(post) + ". To fix: " + "; ".join(advice))
 
-    # Point-to-plane residuals of every line at the solution (outlier poses too, for the bars).
-    all_lines = [ln for ln in lines if ln.ok]
-    full = S.Problem.build(tcp[[ln.pose for ln in all_lines]], [ln.points_L for ln in all_lines])
+    # Point-to-plane residuals of every pose's returns at the solution (outlier poses too,
+    # for the bars): the selected board returns where there are any, else the line's inliers.
+    shown = {k: (selections[k].points_L, selections[k].sample_index) for k in used if k in selections}
+    for ln in lines:
+        if ln.ok and ln.pose not in shown:
+            shown[ln.pose] = (ln.points_L, ln.sample_index)
+    for k, s_ in selections.items():
+        if k not in shown and s_.n_used:
+            shown[k] = (s_.points_L, s_.sample_index)
+    order = sorted(shown)
+    full = S.Problem.build(tcp[order], [shown[k][0] for k in order])
     r_all = S.residuals(xi, full)
-    rms_all = _per_pose_rms(r_all, full.pose, len(all_lines))
+    rms_all = _per_pose_rms(r_all, full.pose, len(order))
     per_pose = [None] * K
-    for i, ln in enumerate(all_lines):
-        per_pose[ln.pose] = float(rms_all[i])
-    pose_of = np.array([ln.pose for ln in all_lines])[full.pose]
+    for i, k in enumerate(order):
+        per_pose[k] = float(rms_all[i])
+    pose_of = np.array(order)[full.pose]
+    sample_of = np.concatenate([shown[k][1] for k in order])
     in_use = np.isin(pose_of, used)
     residuals = r_all[in_use]
+    pose_inliers = [selections[k].n_used if k in selections else ln.n_inliers for k, ln in enumerate(lines)]
     T = make_T(R, t)
     return CalibrationResult(
         T_C_L=T,
@@ -238,12 +327,16 @@ def calibrate(capture: dict, params: CalibrationParams | None = None,
         created_utc=created_utc or utc_now(),
         residuals_m=residuals,
         residual_pose=pose_of[in_use],
-        pose_inliers=[ln.n_inliers for ln in lines],
+        residual_sample=sample_of[in_use],
+        pose_inliers=pose_inliers,
+        sample_selection=[selections[k].to_dict() if k in selections else None for k in range(K)],
         pose_used=[k in set(used) for k in range(K)],
         outlier_poses=sorted(o["pose"] for o in outliers),
         outlier_details=sorted(outliers, key=lambda o: o["pose"]),
         covariance=cov9[:6, :6],
         solver={"objective": "cauchy point-to-plane" + (" then range" if params.refine == "range" else ""),
+                "sample_selection": "consistent with the board plane" if selections else "ransac lines",
+                "other_surfaces": surfaces,
                 "f_scale_m": params.f_scale_m, "covariance": params.covariance,
                 "initialisation": init_info, "nfev": int(nfev), "status": int(sol.status),
                 "message": str(sol.message)},
@@ -251,3 +344,27 @@ def calibrate(capture: dict, params: CalibrationParams | None = None,
         timings={"lines_s": t_lines, "init_s": t_init, "solve_s": t_solve,
                  "total_s": time.perf_counter() - t_start},
     )
+
+
+def _final_outliers(lines: list[PoseLine], used: list[int], selections: dict, excluded: dict,
+                    first: list[dict], params: CalibrationParams) -> list[dict]:
+    """Why each pose left out of the final solve is out, the most telling reason first: its
+    returns' RMS off the plane (select rounds), why its line failed or sat off the plane
+    (the first solve: `first`), or too few of its returns on the plane."""
+    earlier = {o["pose"]: o for o in first}
+    out = []
+    for ln in lines:
+        k = ln.pose
+        if k in used:
+            continue
+        if k in excluded:
+            out.append({"pose": k, "stage": "plane", "reason": excluded[k]})
+        elif k in earlier:
+            out.append(earlier[k])
+        else:
+            s_ = selections.get(k)
+            n_on, n_all = (s_.n_used, s_.n_sector) if s_ is not None else (0, ln.n_sector)
+            out.append({"pose": k, "stage": "plane", "reason": (
+                f"only {n_on} of its {n_all} sector returns lie on the board plane "
+                f"(need {params.min_line_inliers}): another surface in the sector, or a wrong robot pose")})
+    return out

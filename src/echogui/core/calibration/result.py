@@ -55,6 +55,24 @@ class CalibrationResult:
     solver: dict
     params: dict
     timings: dict = field(default_factory=dict)  # not saved: keeps files reproducible
+    # Per pose (None: not judged against the plane): its sector returns split into board
+    # (used), other surfaces, edge (mixed pixels) and scattered; see selection.PoseSelection.
+    sample_selection: list = field(default_factory=list)
+    residual_sample: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))  # not saved
+
+    def clutter_poses(self, min_share: float = 0.02) -> list[dict]:
+        """Poses where other surfaces or the board's edges took at least `min_share` of the
+        sector's returns: [{"pose", "share", "other_surfaces", "edge", "sector_returns"}]."""
+        out = []
+        for s in self.sample_selection or []:
+            if not s or not s.get("sector_returns"):
+                continue
+            n = s["sector_returns"]
+            share = (s["other_surfaces"] + s["edge"]) / n
+            if share >= min_share:
+                out.append({"pose": s["pose"], "share": share, "other_surfaces": s["other_surfaces"],
+                            "edge": s["edge"], "sector_returns": n})
+        return out
 
     def to_json(self) -> dict:
         return {
@@ -80,6 +98,7 @@ class CalibrationResult:
             "params": self.params,
             "residuals_m": np.asarray(self.residuals_m).tolist(),
             "residual_pose": np.asarray(self.residual_pose).astype(int).tolist(),
+            "sample_selection": list(self.sample_selection),
         }
 
     @classmethod
@@ -129,6 +148,7 @@ class CalibrationResult:
             covariance=np.full((6, 6), np.nan) if cov is None else np.asarray(cov, dtype=float),
             solver=dict(d.get("solver", {})),
             params=dict(d.get("params", {})),
+            sample_selection=list(d.get("sample_selection", [])),
         )
 
     def summary(self) -> str:
@@ -140,6 +160,11 @@ class CalibrationResult:
                 f"sigma translation [{st[0]:.2f}, {st[1]:.2f}, {st[2]:.2f}] mm, "
                 f"sigma rotation [{sr[0]:.3f}, {sr[1]:.3f}, {sr[2]:.3f}] deg; "
                 f"translation [{', '.join(f'{1e3 * v:.1f}' for v in self.translation_m)}] mm")
+        clutter = self.clutter_poses()
+        if clutter:
+            text += "\nreturns set aside as not the board: " + ", ".join(
+                f"pose {c['pose']} {100 * c['share']:.0f} % ({c['other_surfaces']} on other surfaces, "
+                f"{c['edge']} at its edges)" for c in clutter)
         if self.outlier_details:
             text += "\n" + "\n".join(f"  pose {o['pose']} not used ({o['stage']}): {o['reason']}"
                                      for o in self.outlier_details)

@@ -48,6 +48,13 @@ class SimOptions:
     lidar_latency_s: float = 0.0        # host time stamp = emission + latency
     robot_noise_m: float = 0.0          # sigma of the reported TCP position (kinematic error)
     # calibration
+    # > 0: the clutter set-up: the board leans this many degrees (its long side rising) on a
+    # side table larger than the board, so the table top and the floor share the sector.
+    # 0: the board lies flat on a table smaller than it (nothing else in the sector).
+    board_lean_deg: float = 0.0
+    # "planned": core.planning.calibration_poses (the whole sector on the board); "taught":
+    # poses as an operator teaches them by hand (see `taught_calibration_poses`).
+    pose_design: str = "planned"
     n_poses: int = 20
     standoff_m: tuple | None = None
     revolutions: float = 10.0  # 1 s a pose, as the app records (see benchmarks/calibration.py)
@@ -76,7 +83,94 @@ def true_board_T_B(opts: SimOptions) -> np.ndarray:
     tilt = Rotation.from_euler("xy", np.radians(opts.board_tilt_deg)).as_matrix()
     T = opts.layout.board_T_B @ make_T(tilt, np.zeros(3))
     T[:2, 3] += np.asarray(opts.board_shift_m, dtype=float)
+    if opts.board_lean_deg:
+        # Lean about the board's x axis with the low edge (-y) resting on the table top, the
+        # board's centre where the layout puts it.
+        T = T @ make_T(Rotation.from_euler("x", opts.board_lean_deg, degrees=True).as_matrix(), np.zeros(3))
     return T
+
+
+# The clutter set-up's side table: its top this much larger than the board's footprint on
+# each side (table top in the sector), 0.2 m clear of the floor's edge effects.
+CLUTTER_TABLE_MARGIN_M = (0.10, 0.12)
+
+
+def _clutter_meshes(opts: SimOptions, board: np.ndarray):
+    """The leaning board, the table it rests on and the prop under its raised edge."""
+    from echogui.devices.sim.scene import Mesh, box_mesh
+
+    lay = opts.layout
+    bx, by = lay.board_size_m
+    th = lay.board_thickness_m
+    corners = np.array([[sx * bx / 2, sy * by / 2, z] for sx in (-1, 1) for sy in (-1, 1) for z in (0.0, -th)])
+    c_B = transform_points(board, corners)
+    top = float(c_B[:, 2].min())  # the board's low edge rests on the table top
+    lo = c_B[:, :2].min(axis=0) - CLUTTER_TABLE_MARGIN_M
+    hi = c_B[:, :2].max(axis=0) + CLUTTER_TABLE_MARGIN_M
+    v, f = box_mesh([lo[0], lo[1], lay.floor_z_m + 0.001], [hi[0], hi[1], top])
+    meshes = [Mesh("table", v, f)]
+    # The prop: a block under the raised edge, set back so that the board hides it from above.
+    raised = c_B[(corners[:, 1] > 0) & (corners[:, 2] < 0)]
+    y_prop = float(raised[:, 1].mean()) - 0.06
+    z_prop = float(np.interp(y_prop, [c_B[:, 1].min(), raised[:, 1].mean()], [top, raised[:, 2].mean()])) - 0.002
+    v, f = box_mesh([lo[0] + 0.15, y_prop - 0.02, top], [hi[0] - 0.15, y_prop + 0.02, z_prop])
+    meshes.append(Mesh("prop", v, f))
+    v, f = box_mesh([-bx / 2, -by / 2, -th], [bx / 2, by / 2, 0.0])
+    meshes.append(Mesh("board", transform_points(board, v), f))
+    return meshes
+
+
+def calibration_scene(opts: SimOptions, ph, T_B_P: np.ndarray, board: np.ndarray):
+    """The scene of a calibration capture: the work cell with its board (and for
+    `board_lean_deg` > 0 the clutter set-up's table, prop and leaning board)."""
+    from echogui.devices.sim.scene import Scene
+
+    if not opts.board_lean_deg:
+        return build_scene(ph, with_bed=True, with_board=True, board_T_B=board, patient_T_B=T_B_P,
+                           layout=opts.layout)
+    cell = build_scene(ph, with_bed=True, with_board=False, patient_T_B=T_B_P, layout=opts.layout)
+    return Scene(cell.meshes + _clutter_meshes(opts, board))
+
+
+def taught_calibration_poses(scene, board_T_B: np.ndarray, T_C_L: np.ndarray, n: int = 20, seed: int = 0,
+                             height_m=(0.25, 0.60), tilt_deg: float = 25.0, yaw_deg: float = 45.0,
+                             min_board_fraction: float = 0.60, sector_deg=planning.SECTOR_DEG,
+                             board_size_m=(0.6, 0.9)) -> np.ndarray:
+    """`n` TCP poses as an operator teaches them over the board, without a planner: the LiDAR
+    `height_m` above the board, the tool's roll and pitch within +-`tilt_deg` of looking
+    straight at the board and its yaw within +-`yaw_deg` of the board's long axis, aimed at a
+    random point of the board's central area, each re-drawn until at least
+    `min_board_fraction` of the sector's rays (noise-free) hit the board."""
+    rng = np.random.default_rng([seed, 3])
+    board_i = scene.index("board")
+    n_B = board_T_B[:3, 2]
+    bx, by = board_T_B[:3, 0], board_T_B[:3, 1]
+    # Tool looking down the board normal (z_C = -n_B), the scan plane (normal y_C) along the
+    # board's long side at zero yaw.
+    R0 = np.stack([by, bx, -n_B], axis=1)
+    ang = np.radians(np.arange(sector_deg[0], sector_deg[1] + 1e-9, 1.0))
+    d_L = np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], axis=1)
+    poses = []
+    for _ in range(200 * n):
+        R = Rotation.from_rotvec(np.radians(rng.uniform(-yaw_deg, yaw_deg)) * n_B).as_matrix() @ R0
+        R = R @ Rotation.from_euler("xy", rng.uniform(-tilt_deg, tilt_deg, 2), degrees=True).as_matrix()
+        target = board_T_B[:3, 3] + bx * rng.uniform(-0.3, 0.3) * board_size_m[0] \
+            + by * rng.uniform(-0.3, 0.3) * board_size_m[1]
+        R_B_L = R @ T_C_L[:3, :3]
+        view = -R_B_L[:, 0]  # the sector's centre ray
+        h = rng.uniform(*height_m)
+        cos_v = -(view @ n_B)
+        if cos_v < 0.5:
+            continue
+        o = target - view * (h / cos_v)
+        T_B_C = make_T(R, o - R @ T_C_L[:3, 3])
+        hits = scene.cast(np.broadcast_to(o, d_L.shape), d_L @ R_B_L.T)
+        if np.mean(hits.geometry == board_i) >= min_board_fraction:
+            poses.append(T_B_C)
+            if len(poses) == n:
+                return np.stack(poses)
+    raise ValueError(f"only {len(poses)} of {n} taught poses see the board with "
+                     f"{100 * min_board_fraction:.0f} % of the sector")
 
 
 def _truth_common(opts: SimOptions, kind: str, ph, T_B_P, board_T_B) -> dict:
@@ -116,10 +210,15 @@ def simulate_calibration(opts: SimOptions = SimOptions()) -> tuple[dict, dict]:
     ph = _phantom(opts)
     T_B_P = patient_placement(opts.layout, opts.patient_shift_m, opts.patient_yaw_deg)
     board = true_board_T_B(opts)
-    scene = build_scene(ph, with_bed=True, with_board=True, board_T_B=board, patient_T_B=T_B_P,
-                        layout=opts.layout)
-    poses = planning.calibration_poses(opts.layout.board_T_B, n=opts.n_poses, standoff_m=opts.standoff_m,
-                                       seed=opts.seed, board_size_m=opts.layout.board_size_m)
+    scene = calibration_scene(opts, ph, T_B_P, board)
+    if opts.pose_design == "taught":
+        poses = taught_calibration_poses(scene, board, opts.T_C_L_true, n=opts.n_poses, seed=opts.seed,
+                                         board_size_m=opts.layout.board_size_m)
+    elif opts.pose_design == "planned":
+        poses = planning.calibration_poses(opts.layout.board_T_B, n=opts.n_poses, standoff_m=opts.standoff_m,
+                                           seed=opts.seed, board_size_m=opts.layout.board_size_m)
+    else:
+        raise ValueError(f"unknown pose design {opts.pose_design!r}")
     record_s = opts.revolutions / opts.model.rotation_hz
     steps = []
     for k, T in enumerate(poses):
@@ -129,20 +228,35 @@ def simulate_calibration(opts: SimOptions = SimOptions()) -> tuple[dict, dict]:
     traj = plan_trajectory(poses[0], steps, t0=T_START_S)
     sensor = C1Sensor(scene, opts.model, seed=opts.seed, t_origin=T_START_S)
     rng = np.random.default_rng([opts.seed, 1])
-    idx, ang, rr, qq = [], [], [], []
+    idx, ang, rr, qq, labels = [], [], [], [], []
     for k, T in enumerate(poses):
         t0, t1, _ = traj.segment(k)
         T_B_L = T @ opts.T_C_L_true  # the robot holds still while recording
-        t, a, r, q, _ = sensor.scan(t0, t1, lambda t, T_B_L=T_B_L: np.broadcast_to(T_B_L, (len(t), 4, 4)))
+        t, a, r, q, _, lab = sensor.scan_with_truth(
+            t0, t1, lambda t, T_B_L=T_B_L: np.broadcast_to(T_B_L, (len(t), 4, 4)))
         idx.append(np.full(len(t), k, np.int32))
         ang.append(a)
         rr.append(r)
         qq.append(q)
+        labels.append(lab)
     arrays = {"tcp_poses": _reported(poses, opts, rng), "pose_index": np.concatenate(idx),
               "angle_deg": np.concatenate(ang), "range_m": np.concatenate(rr),
               "quality": np.concatenate(qq).astype(np.uint8)}
     truth = _truth_common(opts, "calibration", ph, T_B_P, board)
     truth["tcp_poses_true"] = poses
+    truth["board_lean_deg"] = opts.board_lean_deg
+    truth["pose_design"] = opts.pose_design
+    # Per sample (in memory only, like surface_points_B): what each return hit. "on_board":
+    # the board's front face (not its edges' faces, whose returns are off the board plane).
+    geometry = np.concatenate([lab["geometry"] for lab in labels])
+    hit = np.concatenate([lab["hit_B"] for lab in labels])
+    n = board[:3, 2]
+    with np.errstate(invalid="ignore"):
+        on_face = np.abs((hit - board[:3, 3]) @ n) < 1e-4
+    truth["sample_truth"] = {"geometry_names": list(scene.names), "geometry": geometry,
+                             "on_board": (geometry == scene.index("board")) & on_face,
+                             "mixed": np.concatenate([lab["mixed"] for lab in labels]),
+                             "outlier": np.concatenate([lab["outlier"] for lab in labels])}
     return arrays, truth
 
 
@@ -242,6 +356,7 @@ def write_capture(path: str | Path, arrays: dict, truth: dict) -> dict:
     path = Path(path)
     json_path, ply_path = truth_paths(path)
     truth = dict(truth)
+    truth.pop("sample_truth", None)  # per-sample labels: for benchmarks in memory, not a file
     surface = truth.pop("surface_points_B", None)
     if surface is not None and len(surface):
         write_cloud_ply(ply_path, surface)

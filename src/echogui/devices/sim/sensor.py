@@ -137,6 +137,15 @@ class C1Sensor:
     def measure(self, T_B_L: np.ndarray, angle_deg: np.ndarray):
         """(range_m (N,) float64, quality (N,) uint8) for beams from LiDAR poses T_B_L (N,4,4)
         (or one (4,4) for all) at reported angles angle_deg (N,)."""
+        r, q, _ = self.measure_with_truth(T_B_L, angle_deg)
+        return r, q
+
+    def measure_with_truth(self, T_B_L: np.ndarray, angle_deg: np.ndarray):
+        """`measure` plus what only a simulator knows, per sample: {"geometry": the hit
+        geometry's index into the scene's names (-1 a miss), "mixed": a mixed pixel,
+        "outlier": an outlier, "hit_B": the centre ray's noise-free hit point in {B} (NaN
+        for no return)}. Benchmarks score sample selection with it (never part of a contract
+        capture)."""
         m = self.model
         ang = np.asarray(angle_deg, dtype=float).reshape(-1)
         n = ang.size
@@ -154,7 +163,9 @@ class C1Sensor:
         u_out_off = rng.uniform(-m.outlier_m, m.outlier_m, n)
         u_drop = rng.random(n)
         if n == 0:
-            return np.zeros(0), np.zeros(0, dtype=np.uint8)
+            return np.zeros(0), np.zeros(0, dtype=np.uint8), {
+                "geometry": np.zeros(0, np.int32), "mixed": np.zeros(0, bool), "outlier": np.zeros(0, bool),
+                "hit_B": np.zeros((0, 3))}
 
         fire = np.radians(ang + jitter)
         half = np.radians(0.5 * m.beam_divergence_deg)
@@ -182,7 +193,8 @@ class C1Sensor:
         valid = np.isfinite(r) & (cos_i >= np.cos(np.radians(m.grazing_limit_deg)))
         r = np.where(valid, r, 0.0)
         r = r + z_noise * m.range_sigma(r)
-        r = np.where(u_out < m.outlier_p, r + u_out_off, r)
+        outlier = u_out < m.outlier_p
+        r = np.where(outlier, r + u_out_off, r)
         valid &= (u_drop >= m.dropout_p)
         valid &= (r >= m.min_range_m) & (r <= m.max_range_m)
         r = np.where(valid, np.round(r / m.range_quantum_m) * m.range_quantum_m, 0.0)
@@ -192,11 +204,19 @@ class C1Sensor:
         far = np.clip(1.0 - np.where(valid, r, 0.0) / m.max_range_m, 0.0, 1.0)
         q = np.round(m.quality_max * (0.25 + 0.75 * np.sqrt(cos_i)) * (0.4 + 0.6 * far ** 2) / 1.0)
         quality = np.where(valid, np.clip(q, 1, m.quality_max), 0).astype(np.uint8)
-        return r, quality
+        truth = {"geometry": np.where(valid, hits.geometry[:n], -1).astype(np.int32),
+                 "mixed": mixed & valid, "outlier": outlier & valid,
+                 "hit_B": np.where(valid[:, None], o + dirs(fire) * np.where(valid, r_c, 0.0)[:, None], np.nan)}
+        return r, quality, truth
 
     def scan(self, t0: float, t1: float, T_B_L_at):
         """Samples in [t0, t1) with the LiDAR pose at each sample time from `T_B_L_at(t)`
         (-> (N,4,4)): (t, angle_deg, range_m, quality, start_flag)."""
-        t, angle, start = self.sample_times(t0, t1)
-        r, q = self.measure(T_B_L_at(t), angle) if t.size else (np.zeros(0), np.zeros(0, np.uint8))
+        t, angle, r, q, start, _ = self.scan_with_truth(t0, t1, T_B_L_at)
         return t, angle, r, q, start
+
+    def scan_with_truth(self, t0: float, t1: float, T_B_L_at):
+        """`scan` plus the per-sample truth of `measure_with_truth`."""
+        t, angle, start = self.sample_times(t0, t1)
+        r, q, truth = self.measure_with_truth(T_B_L_at(t), angle)
+        return t, angle, r, q, start, truth
