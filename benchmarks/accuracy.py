@@ -70,7 +70,7 @@ from echogui.core.evaluation import surface_metrics, tangential_error, trials_re
 from echogui.core.io import to_jsonable
 from echogui.core.phantoms import list_phantoms, load_phantom, load_template
 from echogui.core.preprocessing import PreprocessParams, preprocess
-from echogui.core.probe_pose import probe_pose
+from echogui.core.probe_pose import ProbePoseParams, probe_pose
 from echogui.core.reconstruction import reconstruct
 from echogui.core.registration import RegistrationParams, register
 from echogui.devices.sim.capture import SimOptions, simulate_sweeps
@@ -136,21 +136,171 @@ def run_trials(phantoms, n_trials, methods, templates, trial_set=0):
     return rows, log
 
 
-def surface_table(names, n_configs=5):
+# Table II, as issue 11 measures it: the chest region without alignment, 10 seeded captures
+# (5 male, 5 female mannequins) at the bedside defaults and at the farthest stand-off.
+SURFACE_CONFIGS = (("bedside defaults", 0.10, (12.0, -12.0)), ("farthest stand-off", 0.30, (12.0, -12.0)))
+# The preprocessing (the default) and, for the record, the Poisson surface at ~20 mm cells
+# (PreprocessParams.poisson_cell_m: a better surface, a worse estimate; see there).
+SURFACE_VARIANTS = (("preprocessed", PreprocessParams()), ("20 mm cells", PreprocessParams(poisson_cell_m=0.02)))
+PREVIOUS_PROBE = ProbePoseParams(normal_radius_m=0.0)  # the paper's k = 30 nearest points
+# The paper's Table II (mannequins, FGR + ICP aligned; N = 10).
+PAPER_TABLE_II = {"f_icp": 0.976, "e_icp_m": 0.00282, "c_l": 0.968, "e_rmse_m": 0.00278, "e95_m": 0.00486}
+
+
+def sensor_model(kind: str):
+    """'doc': the C1 model of rplidar-c1.md (the simulator's default). 'harsh': 1.5x its
+    range noise (which is what the raw-cloud figures of issue 11 correspond to: 5.3 mm RMSE,
+    8.4 mm e95 in the chest region here, 5.4 / 8.3 there), 3 % outliers and every footprint
+    that straddles a depth edge a mixed pixel, 1.5 deg wide: preprocessing built for the
+    sensor must not depend on the model's exact numbers."""
+    from echogui.devices.sim.sensor import C1Model
+
+    if kind == "doc":
+        return C1Model()
+    return C1Model(range_sigma_m=0.003, range_sigma_rel=0.003, outlier_p=0.03, mixed_pixel_p=1.0,
+                   beam_divergence_deg=1.5)
+
+
+def _surface_capture(name, seed, shift, yaw, clearance, tilts, model):
+    arr, truth = simulate_sweeps(SimOptions(phantom=name, seed=seed, patient_shift_m=tuple(shift),
+                                            patient_yaw_deg=float(yaw), clearance_m=float(clearance),
+                                            tilts_deg=tilts, model=model))
+    return np.asarray(reconstruct(arr, np.asarray(truth["T_C_L"])).points), truth
+
+
+def _angle_deg(a, b) -> float:
+    return float(np.degrees(np.arccos(np.clip(abs(np.dot(a, b)) / (np.linalg.norm(a) * np.linalg.norm(b)), 0, 1))))
+
+
+def _definitions(cloud, in_region, V, faces, truth):
+    """The same cloud under other reference definitions (why figures differ between
+    reports): unaligned distances of the whole cloud to the 3 mm truth points
+    (CAPTURE.truth.ply, what `evaluate-surface` and this table measured before), and the
+    share of the chest's mesh vertices (facing up) with a point within 5 mm."""
+    from scipy.spatial import cKDTree
+
+    d = cKDTree(np.asarray(truth["surface_points_B"])).query(cloud)[0]
+    T_B_P = np.asarray(truth["patient_T_B"])
+    up = (V - T_B_P[:3, 3]) @ T_B_P[:3, 2] > 0.05
+    verts = V[up & in_region(V)]
+    near = cKDTree(cloud).query(verts, distance_upper_bound=0.005)[0]
+    return {"points3mm_rmse_m": float(np.sqrt(np.mean(d ** 2))), "vertex_coverage": float(np.mean(np.isfinite(near)))}
+
+
+def surface_table(names, templates, n_per_phantom=5, sensor="doc"):
+    """Per capture: the raw cloud and the preprocessed ones (SURFACE_VARIANTS) in the chest
+    region unaligned (distances to the true mesh; coverage of the visible true surface within
+    5 mm), the paper's aligned metrics, preprocessing CPU/wall time, the estimate ('ours',
+    leave-one-out) and its probe normal against the true normal at the PMI (with the paper's
+    k = 30 neighbours and with the present 20 mm disc), and the normal of the preprocessed
+    points around the true PMI itself (the surface's own share of the normal's error)."""
+    from echogui.core.evaluation_surface import (chest_region_P, in_region_P, region_surface_metrics,
+                                                 visible_surface_samples)
+    from echogui.core.geometry import transform_points
+    from echogui.core.probe_pose import pca_normal
+
+    model = sensor_model(sensor)
     out = []
-    configs = [(0.10, (12.0, -12.0)), (0.20, (12.0, -12.0)), (0.30, (12.0, -12.0)),
-               (0.15, (20.0, -5.0)), (0.25, (5.0, -20.0))][:n_configs]
-    for name in names:
-        for k, (clearance, tilts) in enumerate(configs):
-            raw, truth = capture(name, seed=500 + k, shift=(0, 0), yaw=0.0, clearance=clearance, tilts=tilts)
-            pre = preprocess(raw)
-            m = surface_metrics(pre.points, np.asarray(truth["surface_points_B"]))
-            out.append({"phantom": name, "clearance_m": clearance, "tilts_deg": tilts, **m})
-            print(f"  surface {name:20s} clearance {clearance:.2f} tilts {tilts}: f_icp {m['f_icp']:.3f} "
-                  f"e_icp {m['e_icp_m'] * 1e3:.2f} c_l {m['c_l'] * 100:.1f}% e_rmse {m['e_rmse_m'] * 1e3:.2f} "
-                  f"e95 {m['e95_m'] * 1e3:.2f} | unaligned e_rmse {m['unaligned']['e_rmse_m'] * 1e3:.2f} "
-                  f"e95 {m['unaligned']['e95_m'] * 1e3:.2f} mm", file=sys.stderr, flush=True)
+    for label, clearance, tilts in SURFACE_CONFIGS:
+        for name in names:
+            ph = load_phantom(name)
+            region = chest_region_P(ph.landmarks_m)
+            for k in range(n_per_phantom):
+                rng = np.random.default_rng([k, 11, int(clearance * 100)])
+                shift, yaw = rng.uniform(-0.03, 0.03, 2), rng.uniform(-8, 8)
+                raw, truth = _surface_capture(name, 500 + k, shift, yaw, clearance, tilts, model)
+                T_B_P = np.asarray(truth["patient_T_B"])
+                V = transform_points(T_B_P, ph.vertices)
+                cov_pts = visible_surface_samples(V, ph.faces, T_B_P, region)
+
+                def in_region(x, T_B_P=T_B_P, region=region):
+                    return in_region_P(x, T_B_P, region)
+
+                row = {"config": label, "phantom": name, "seed": 500 + k, "clearance_m": clearance,
+                       "n_raw": len(raw)}
+                row["raw"] = region_surface_metrics(raw, in_region(raw), V, ph.faces, cov_pts)
+                row["raw"].update(_definitions(raw, in_region, V, ph.faces, truth))
+                pmi, n_true = np.asarray(truth["pmi_B"]), np.asarray(truth["pmi_normal_B"])
+                for key, pp in SURFACE_VARIANTS:
+                    c0, t0 = time.process_time(), time.perf_counter()
+                    pre = preprocess(raw, pp)
+                    cpu, wall = time.process_time() - c0, time.perf_counter() - t0
+                    m = region_surface_metrics(pre.points, in_region(pre.points), V, ph.faces, cov_pts)
+                    m.update(_definitions(pre.points, in_region, V, ph.faces, truth))
+                    nb = pre.points[np.argsort(np.linalg.norm(pre.points - pmi, axis=1))[:30]]
+                    reg = register(pre.points, pre.normals, "auto",
+                                   RegistrationParams(method="ours", atlas_exclude=(name,)), templates=templates)
+                    probe = probe_pose(pre.points, reg.template_point_B)
+                    probe_k30 = probe_pose(pre.points, reg.template_point_B, params=PREVIOUS_PROBE)
+                    al = surface_metrics(pre.points, np.asarray(truth["surface_points_B"]))
+                    m.update(cpu_s=cpu, wall_s=wall, n_points=len(pre.points), converged=bool(reg.converged),
+                             surface_normal_deg=_angle_deg(pca_normal(nb, n_true), n_true),
+                             probe_normal_deg=_angle_deg(probe.normal, n_true),
+                             probe_normal_k30_deg=_angle_deg(probe_k30.normal, n_true),
+                             e_par_m=float(tangential_error(probe.point_m, probe.normal, pmi)),
+                             aligned={k2: al[k2] for k2 in ("f_icp", "e_icp_m", "c_l", "e_rmse_m", "e95_m")})
+                    row[key] = m
+                out.append(row)
+                r, a = row["raw"], row["preprocessed"]
+                print(f"  surface {label:18s} {name:16s} s{500 + k}: chest rmse/e95/cover raw {r['e_rmse_m'] * 1e3:.2f}/"
+                      f"{r['e95_m'] * 1e3:.2f}/{r['coverage'] * 100:.1f}%  preprocessed {a['e_rmse_m'] * 1e3:.2f}/"
+                      f"{a['e95_m'] * 1e3:.2f}/{a['coverage'] * 100:.1f}%  probe normal {a['probe_normal_k30_deg']:.1f} "
+                      f"(k 30) -> {a['probe_normal_deg']:.1f} deg  e_par {a['e_par_m'] * 1e3:.1f} mm  cpu {a['cpu_s']:.2f} s",
+                      file=sys.stderr, flush=True)
     return out
+
+
+def print_surface_table(surf, sensor="doc"):
+    """Table II: one block per configuration, mean (and worst) over its 10 captures."""
+    mm = 1e3
+    keys = [k for k, _ in SURFACE_VARIANTS]
+    print(f"\nTable II, chest region, unaligned (sensor model: {sensor}; mean over 10 captures, worst in brackets; "
+          f"targets: rmse <= 1.5 mm, e95 <= 3.0 mm, coverage >= 95 % of raw, preprocessing <= 0.6 s)")
+    print(f"{'configuration':20s}{'cloud':14s}{'rmse mm':>14s}{'e95 mm':>14s}{'cover 5mm':>10s}{'/ raw':>8s}"
+          f"{'cpu s':>7s}{'wall s':>7s}{'e_par mm':>9s}{'n@PMI':>7s}{'probe n k30 -> 20mm':>21s}")
+    for label, _, _ in SURFACE_CONFIGS:
+        rows = [r for r in surf if r["config"] == label]
+        for key in ["raw"] + keys:
+            v = [r[key] for r in rows]
+            ratio = np.array([x["coverage"] / r["raw"]["coverage"] for x, r in zip(v, rows)])
+            cells = (f"{np.mean([x['e_rmse_m'] for x in v]) * mm:6.2f} ({np.max([x['e_rmse_m'] for x in v]) * mm:5.2f})"
+                     f"{np.mean([x['e95_m'] for x in v]) * mm:7.2f} ({np.max([x['e95_m'] for x in v]) * mm:5.2f})"
+                     f"{np.mean([x['coverage'] for x in v]) * 100:9.1f}%{np.min(ratio) * 100:7.1f}%")
+            if key != "raw":
+                ok = [x for x in v if x["converged"]]
+                cells += (f"{np.median([x['cpu_s'] for x in v]):7.2f}{np.median([x['wall_s'] for x in v]):7.2f}"
+                          f"{np.mean([x['e_par_m'] for x in v]) * mm:9.1f}{np.median([x['surface_normal_deg'] for x in v]):6.1f}°"
+                          f"{np.median([x['probe_normal_k30_deg'] for x in ok]):12.1f}° -> {np.median([x['probe_normal_deg'] for x in ok]):4.1f}°")
+            print(f"{label:20s}{key:14s}{cells}")
+    print("(/ raw: the worst capture's coverage ratio; cpu/wall: median preprocessing time; e_par: mean tangential "
+          "error of 'ours'; n@PMI: median angle of the PCA normal of the 30 preprocessed points nearest the true PMI "
+          "to the true normal; probe n: median over converged captures of the estimate's n_S to the true normal at "
+          "the PMI, with the paper's 30 neighbours and with the present 20 mm disc)")
+    print("\nThe same clouds under other definitions (mean): rmse of the whole cloud to the 3 mm truth points "
+          "(what this table reported before), coverage of the chest's mesh vertices")
+    for label, _, _ in SURFACE_CONFIGS:
+        rows = [r for r in surf if r["config"] == label]
+        print(f"{label:20s}" + "".join(
+            f"{key} {np.mean([r[key]['points3mm_rmse_m'] for r in rows]) * mm:.2f} mm, "
+            f"{np.mean([r[key]['vertex_coverage'] for r in rows]) * 100:.1f} %   " for key in ["raw"] + keys))
+    print("\nTable II as the paper measures it (FGR + ICP aligned to the truth points), mean ± SD over 10 captures")
+    akeys = ("f_icp", "e_icp_m", "c_l", "e_rmse_m", "e95_m")
+    scale = {"f_icp": 1.0, "e_icp_m": mm, "c_l": 100.0, "e_rmse_m": mm, "e95_m": mm}
+    print(f"{'configuration':34s}" + "".join(f"{k:>14s}" for k in ("f_icp", "e_icp mm", "c_l %", "e_rmse mm", "e95 mm")))
+    for label, _, _ in SURFACE_CONFIGS:
+        for key in keys:
+            v = [r[key]["aligned"] for r in surf if r["config"] == label]
+            print(f"{label + ', ' + key:34s}" + "".join(
+                f"{np.mean([x[k] for x in v]) * scale[k]:8.3f}±{np.std([x[k] for x in v], ddof=1) * scale[k]:5.3f}" for k in akeys))
+    print(f"{'the paper (real C1, N = 10)':34s}" + "".join(f"{PAPER_TABLE_II[k] * scale[k]:14.3f}" for k in akeys))
+
+
+def run_surface(phantoms, templates, args):
+    male = next((p for p in ("male_muscular", "male_stocky") if p in phantoms), phantoms[0])
+    female = next((p for p in ("female_muscular", "female_leaning_slim") if p in phantoms), phantoms[-1])
+    surf = surface_table([male, female], templates, sensor=args.surface_sensor)
+    print_surface_table(surf, args.surface_sensor)
+    return surf
 
 
 def main(argv=None):
@@ -163,6 +313,9 @@ def main(argv=None):
                          "(ours without the shape model), template "
                          "(patient-frame template fit), atlas (template fit, then atlases from it; leave-one-out)")
     ap.add_argument("--no-surface", action="store_true")
+    ap.add_argument("--surface-only", action="store_true", help="only Table II (no trials)")
+    ap.add_argument("--surface-sensor", choices=("doc", "harsh"), default="doc",
+                    help="Table II's sensor model: rplidar-c1.md's, or a harsher one (see sensor_model)")
     ap.add_argument("--trial-set", type=int, default=0,
                     help="0: the trials the settings were chosen on; N > 0: fresh seeds, placements and noise")
     args = ap.parse_args(argv)
@@ -172,6 +325,11 @@ def main(argv=None):
                 if not load_phantom(p).is_template_source]
     methods = args.methods.split(",")
     templates = {k: load_template(k) for k in ("male", "female")}
+    if args.surface_only:
+        surf = run_surface(phantoms, templates, args)
+        (out / "surface.json").write_text(json.dumps(to_jsonable({"surface": surf}), indent=1))
+        print(f"\n-> {out}/surface.json", file=sys.stderr)
+        return 0
     print(f"{len(phantoms)} phantoms x {args.trials} trials, methods {methods}", file=sys.stderr)
     rows, log = run_trials(phantoms, args.trials, methods, templates, args.trial_set)
     summary = {}
@@ -202,22 +360,7 @@ def main(argv=None):
     print(f"{'converged':22s}" + "".join(f"{summary[m]['success_rate'] * 100:21.0f}%" for m in methods))
     print(f"{'median registration':22s}" + "".join(f"{summary[m]['median_registration_s']:21.2f}s" for m in methods))
     print(f"{'median preprocess':22s}" + "".join(f"{summary[m]['median_preprocess_s']:21.2f}s" for m in methods))
-    surf = []
-    if not args.no_surface:
-        male = next((p for p in ("male_muscular", "male_stocky") if p in phantoms), phantoms[0])
-        female = next((p for p in ("female_muscular", "female_leaning_slim") if p in phantoms), phantoms[-1])
-        surf = surface_table([male, female])
-        print()
-        print(f"{'phantom':20s}{'f_icp':>12s}{'e_icp mm':>12s}{'c_l %':>12s}{'e_rmse mm':>12s}{'e95 mm':>12s}"
-              f"{'unal. rmse':>12s}{'unal. e95':>12s}")
-        for name in (male, female):
-            r = [s for s in surf if s["phantom"] == name]
-            f = lambda k, sc=1.0: f"{np.mean([x[k] for x in r]) * sc:6.2f}±{np.std([x[k] for x in r], ddof=1) * sc:4.2f}"  # noqa: E731
-            g = lambda k: f"{np.mean([x['unaligned'][k] for x in r]) * 1e3:6.2f}±{np.std([x['unaligned'][k] for x in r], ddof=1) * 1e3:4.2f}"  # noqa: E731
-            print(f"{name:20s}{f('f_icp'):>12s}{f('e_icp_m', 1e3):>12s}{f('c_l', 100):>12s}{f('e_rmse_m', 1e3):>12s}"
-                  f"{f('e95_m', 1e3):>12s}{g('e_rmse_m'):>12s}{g('e95_m'):>12s}")
-    for s in surf:
-        s.pop("T_gt_cloud", None)
+    surf = [] if args.no_surface else run_surface(phantoms, templates, args)
     (out / "accuracy.json").write_text(json.dumps(to_jsonable({"summary": summary, "log": log, "surface": surf}),
                                                   indent=1))
     print(f"\n-> {out}/TRIALS_*.csv, accuracy.json", file=sys.stderr)

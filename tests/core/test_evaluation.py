@@ -145,3 +145,42 @@ def test_evaluate_surface_cli(surface_case, tmp_path, capsys):
     write_cloud_ply(tmp_path / "mm.ply", cloud * 1000)
     assert main(["evaluate-surface", str(tmp_path / "mm.ply"), str(tmp_path / "gt.ply")]) == 2
     assert "millimetres" in capsys.readouterr().err
+
+
+def _plane_mesh(half=0.2, step=0.01):
+    g = np.arange(-half, half + 1e-9, step)
+    X, Y = np.meshgrid(g, g)
+    V = np.c_[X.ravel(), Y.ravel(), np.zeros(X.size)]
+    n = len(g)
+    i = (np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None, :]).ravel()
+    F = np.r_[np.c_[i, i + 1, i + n], np.c_[i + 1, i + n + 1, i + n]]
+    return V, F
+
+
+def test_region_metrics_are_distances_to_the_mesh_and_coverage_of_the_visible_surface():
+    from echogui.core.evaluation_surface import in_region_P, region_surface_metrics, visible_surface_samples
+
+    V, F = _plane_mesh()
+    region = (0.1, -0.1, 0.1)
+    cover = visible_surface_samples(V, F, np.eye(4), region, spacing_m=0.004)
+    assert len(cover) > 2000 and np.allclose(cover[:, 2], 0.0, atol=1e-6)
+    rng = np.random.default_rng(0)
+    # A cloud 2 mm above the plane over the region's left half only (x < 0), and points
+    # outside the region that must not count in the distances.
+    xy = np.c_[rng.uniform(-0.1, 0.0, 20000), rng.uniform(-0.1, 0.1, 20000)]
+    cloud = np.r_[np.c_[xy, np.full(len(xy), 0.002)], [[0.15, 0.0, 0.05]]]
+    m = region_surface_metrics(cloud, in_region_P(cloud, np.eye(4), region), V, F, cover)
+    assert m["e_rmse_m"] == pytest.approx(0.002, abs=1e-5) and m["e95_m"] == pytest.approx(0.002, abs=1e-5)
+    assert m["n_points"] == 20000
+    # The left half, and the right's first sqrt(5^2 - 2^2) = 4.6 mm of the 200 mm width.
+    assert m["coverage"] == pytest.approx(0.5 + 0.0046 / 0.2, abs=0.012)
+
+
+def test_the_chest_region_comes_from_the_landmarks():
+    from echogui.core.evaluation_surface import chest_region_P
+    from echogui.core.phantoms import load_phantom
+
+    ph = load_phantom("male_muscular")
+    half, y_lo, y_hi = chest_region_P(ph.landmarks_m)
+    assert y_lo < ph.pmi_m[1] < y_hi and abs(ph.pmi_m[0]) < half
+    assert 0.1 < half < 0.25 and 0.15 < y_hi - y_lo < 0.3

@@ -135,3 +135,37 @@ def test_a_tilted_bed_is_found():
     R = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
     plane, _ = find_bed_plane(pts @ R.T, np.array([0.0, 0.0, 1.0]), PreprocessParams())
     assert np.degrees(np.arccos(plane[:3] @ R[:, 2])) < 1.0 and abs(plane[3]) < 0.003, plane
+
+
+def _scene_distance(meshes, pts):
+    scene = o3d.t.geometry.RaycastingScene()
+    for m in meshes:
+        scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(m))
+    return scene.compute_distance(o3d.core.Tensor(pts.astype(np.float32))).numpy()
+
+
+def test_the_surface_is_denoised_in_the_chest_region_without_losing_coverage():
+    """Issue 11's measure on a known surface: in the chest region and without alignment,
+    the preprocessed points lie on the true skin far closer than the raw samples do, the
+    visible chest stays as covered (5 mm), and the veil of mixed pixels behind the body's
+    outline (every footprint on a depth edge mixed here) is gone."""
+    from dataclasses import replace
+
+    from echogui.core.evaluation_surface import in_region_P, region_surface_metrics, visible_surface_samples
+
+    raw = sb.simulate_raw_cloud(sb.MALE, seed=5, cfg=replace(sb.SweepConfig(), mixed_pixel_prob=1.0))
+    res = preprocess(raw)
+    torso = sb.torso_mesh(sb.MALE, step=0.002)
+    V, F = np.asarray(torso.vertices), np.asarray(torso.triangles)
+    region = (0.13, -0.06, 0.20)  # |x| <= 13 cm, from 6 cm below the xiphoid to the shoulders
+    cover = visible_surface_samples(V, F, np.eye(4), region)
+    before = region_surface_metrics(raw, in_region_P(raw, np.eye(4), region), V, F, cover)
+    after = region_surface_metrics(res.points, in_region_P(res.points, np.eye(4), region), V, F, cover)
+    assert after["e_rmse_m"] < 0.35 * before["e_rmse_m"] and after["e_rmse_m"] < 0.0015, (before, after)
+    assert after["e95_m"] < 0.003 and after["e95_m"] < 0.5 * before["e95_m"]
+    assert after["coverage"] >= 0.95 * before["coverage"] and before["coverage"] > 0.9
+    # The veil: raw returns far (> 1 cm) from every surface of the scene, above the bed.
+    d_scene = _scene_distance(sb.scene_meshes(sb.MALE), raw)
+    veil = (d_scene > 0.010) & (raw[:, 2] > sb.BED_TOP_Z + 0.015)
+    assert veil.sum() > 200
+    assert np.max(_scene_distance([torso], res.points)) < 0.006

@@ -24,7 +24,8 @@ def test_nearest_point_and_radial_normal_on_a_sphere():
     assert np.array_equal(pose.point_m, pts[i]) and pose.index == i
     radial = pts[i] / np.linalg.norm(pts[i])
     assert np.degrees(np.arccos(pose.normal @ radial)) < 3.0
-    assert len(pose.neighbours) == 30
+    within = np.linalg.norm(pts - pts[i], axis=1) <= ProbePoseParams().normal_radius_m
+    assert len(pose.neighbours) == max(30, int(within.sum()))  # the 20 mm disc, or the 30 nearest
 
 
 def test_probe_frame_z_into_body_x_toward_head_and_standoff():

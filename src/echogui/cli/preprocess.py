@@ -37,7 +37,8 @@ def run(args) -> int:
         d.mkdir(parents=True, exist_ok=True)
         for i, s in enumerate(res.stages):
             write_cloud_ply(d / f"{i}_{s.name}.ply", s.points)
-    counts = " -> ".join(f"{s.name} {s.count}" for s in res.stages)
+    counts = " -> ".join(f"{s.name} {s.count} ({s.elapsed_s:.2f} s)" for s in res.stages)
     total = sum(s.elapsed_s for s in res.stages)
-    print(f"{counts} in {total:.2f} s -> {out}", file=sys.stderr)
+    cpu = sum(s.cpu_s for s in res.stages)
+    print(f"{counts}; {total:.2f} s ({cpu:.2f} s CPU) -> {out}", file=sys.stderr)
     return 0

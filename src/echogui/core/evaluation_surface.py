@@ -128,6 +128,77 @@ def surface_metrics_detailed(cloud: np.ndarray, gt_points: np.ndarray, gt_triang
     return out, {"aligned": aligned, "d_aligned": d_al, "d_unaligned": d_un}
 
 
+# ---------------------------------------------------------------------------------------
+# the chest region, unaligned: what the robot uses (issue 11)
+
+COVERAGE_TOLERANCE_M = 0.005
+
+
+def chest_region_P(landmarks: dict) -> tuple[float, float, float]:
+    """The anterior chest wall of a phantom in its own frame {P} (+x left, +y head, +z
+    anterior): (half width, y_low, y_high). From the jugular notch down to 6 cm below the
+    xiphisternal junction (the PMI's level and the ribs under it), between the shoulder
+    joints less 3 cm (the flanks and armpits, which the sweeps see obliquely, are out)."""
+    y_hi = float(landmarks["jugular_notch"][1])
+    y_lo = float(landmarks["xiphisternal_junction"][1]) - 0.06
+    half = float(abs(landmarks["shoulder_joint_left"][0])) - 0.03
+    return half, y_lo, y_hi
+
+
+def in_region_P(points_B: np.ndarray, T_B_P: np.ndarray, region) -> np.ndarray:
+    """Points (in {B}) whose projection onto the {P} x-y plane lies in `region`."""
+    half, y_lo, y_hi = region
+    q = (np.asarray(points_B, float) - T_B_P[:3, 3]) @ T_B_P[:3, :3]
+    return (np.abs(q[:, 0]) <= half) & (q[:, 1] >= y_lo) & (q[:, 1] <= y_hi)
+
+
+def visible_surface_samples(vertices_B: np.ndarray, triangles: np.ndarray, T_B_P: np.ndarray, region,
+                            spacing_m: float = 0.002, min_cos: float = 0.5, seed: int = 0) -> np.ndarray:
+    """The true surface a scan of the region can see: first hits of rays along -anterior
+    ({P}'s -z) on a jittered grid over `region`, where the surface faces up (cos of its
+    normal to anterior >= `min_cos`). The reference for coverage: what is under the sweeps,
+    not the undersides and flanks no sweep sees."""
+    import open3d as o3d
+
+    half, y_lo, y_hi = region
+    rng = np.random.default_rng([seed, 11])
+    X, Y = np.meshgrid(np.arange(-half, half, spacing_m), np.arange(y_lo, y_hi, spacing_m))
+    g = np.stack([X.ravel(), Y.ravel(), np.full(X.size, 1.5)], axis=1)
+    g[:, :2] += rng.uniform(-0.5, 0.5, (len(g), 2)) * spacing_m
+    o = g @ T_B_P[:3, :3].T + T_B_P[:3, 3]
+    d = np.broadcast_to(-T_B_P[:3, 2], o.shape)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices_B, np.float32)),
+                        o3d.core.Tensor(np.asarray(triangles, np.uint32)))
+    ans = scene.cast_rays(o3d.core.Tensor(np.concatenate([o, d], axis=1).astype(np.float32)))
+    t = ans["t_hit"].numpy().astype(float)
+    n = ans["primitive_normals"].numpy().astype(float)
+    ok = np.isfinite(t) & (np.abs(n @ T_B_P[:3, 2]) >= min_cos)
+    return o[ok] + d[ok] * t[ok, None]
+
+
+def region_surface_metrics(cloud: np.ndarray, in_region: np.ndarray, vertices: np.ndarray,
+                           triangles: np.ndarray, coverage_points: np.ndarray,
+                           coverage_tol_m: float = COVERAGE_TOLERANCE_M) -> dict:
+    """Unaligned surface metrics of a cloud over a region: distances of its points in the
+    region (`in_region` mask) to the true surface mesh (point-to-triangle, so not biased by a
+    reference point set's spacing), and the share of the true visible surface
+    (`coverage_points`) that has a cloud point within `coverage_tol_m`."""
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    cloud = np.asarray(cloud, float)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(triangles, np.uint32)))
+    d = (scene.compute_distance(o3d.core.Tensor(cloud[in_region].astype(np.float32))).numpy().astype(float)
+         if np.any(in_region) else np.full(1, np.nan))
+    near = cKDTree(cloud).query(coverage_points, distance_upper_bound=coverage_tol_m)[0] if len(cloud) else np.inf
+    return {"e_rmse_m": float(np.sqrt(np.mean(d ** 2))), "e95_m": float(np.percentile(d, 95)),
+            "e_median_m": float(np.median(d)), "n_points": int(np.count_nonzero(in_region)),
+            "coverage": float(np.mean(np.isfinite(near))), "coverage_tol_m": coverage_tol_m}
+
+
 def error_figure(path, points, distances, gt_points=None, title=""):
     """Fig. 7 style: cloud coloured by distance to ground truth (blue < 2, green 2–8, red > 8 mm)."""
     import matplotlib

@@ -71,13 +71,26 @@ class PreprocessParams:
     # Poisson
     normal_radius_m: float = 0.02
     normal_max_nn: int = 30
-    poisson_depth: int = 6                 # ~7 mm cells: 8 cost ~0.2 s more CPU and left more range noise (RMSE 1.5 vs 1.3 mm)
+    # The Poisson surface is the denoiser: its finest cells set how far it averages. Depth 6
+    # gives ~10 mm cells on a chest's 0.6 m bounding cube. `poisson_cell_m` sets the cell
+    # size instead (depth from the cloud's extent, rounded, clamped to 4..8): 0.02 (depth 5)
+    # measured a better surface and 0.2 s less CPU (chest RMSE 0.60-0.79 mm against
+    # 0.64-0.96 at the C1 noise of rplidar-c1.md, 0.68-0.98 against 0.96-1.52 at 1.5x it)
+    # but a worse estimate: the registration, tuned on this surface, went from 4.2 to 11.6 mm
+    # mean e_par on 9 trials of trial set 0 (issue 11's note). Not the default for that.
+    poisson_depth: int = 6                 # 8 cost ~0.2 s more CPU and left more range noise (RMSE 1.5 vs 1.3 mm)
+    poisson_cell_m: float | None = None
     poisson_scale: float = 1.1
     poisson_samples_per_node: float = 4.0  # > default 1.5: smoother and ~2x faster on C1 noise
     density_quantile: float = 0.05
     trim_distance_m: float = 0.010
     surface_max_distance_m: float = 0.008
     project_to_surface: bool = True
+    # Normals of the output: the triangle's each point lands on (marching-cubes facets: 10 deg
+    # median from the true normal at the PMI), or with `interpolate_normals` the mesh's vertex
+    # normals interpolated there (5 deg). The registration was tuned on the triangle normals:
+    # interpolated ones took its mean e_par on 9 trials from 4.2 to 5.4 mm (issue 11's note).
+    interpolate_normals: bool = False
 
 
 @dataclass
@@ -299,8 +312,12 @@ def preprocess(points: np.ndarray, params: PreprocessParams = PreprocessParams()
     body = _pcd(p)
     body.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(params.normal_radius_m, params.normal_max_nn))
     body.orient_normals_to_align_with_direction(anterior)
+    depth = params.poisson_depth
+    if params.poisson_cell_m:
+        extent = float(np.max(p.max(axis=0) - p.min(axis=0))) * params.poisson_scale
+        depth = int(np.clip(np.round(np.log2(extent / params.poisson_cell_m)), 4, 8))
     mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
-        body, depth=params.poisson_depth, scale=params.poisson_scale,
+        body, depth=depth, scale=params.poisson_scale,
         samples_per_node=params.poisson_samples_per_node, n_threads=1)
     dens = np.asarray(dens)
     mesh.remove_vertices_by_mask(dens < np.quantile(dens, params.density_quantile))
@@ -309,7 +326,7 @@ def preprocess(points: np.ndarray, params: PreprocessParams = PreprocessParams()
     mesh.remove_unreferenced_vertices()
     if len(mesh.triangles) == 0:
         raise InputError("surface reconstruction produced no surface: too few body points", source)
-    record("poisson", np.asarray(mesh.vertices), t0, triangles=int(len(mesh.triangles)))
+    record("poisson", np.asarray(mesh.vertices), t0, triangles=int(len(mesh.triangles)), depth=depth)
 
     t0 = time.perf_counter()
     scene = o3d.t.geometry.RaycastingScene()
@@ -317,6 +334,13 @@ def preprocess(points: np.ndarray, params: PreprocessParams = PreprocessParams()
     q = scene.compute_closest_points(o3d.core.Tensor(p.astype(np.float32)))
     cp = q["points"].numpy().astype(float)
     tri_n = q["primitive_normals"].numpy().astype(float)
+    if params.interpolate_normals:
+        mesh.compute_vertex_normals()
+        vn = np.asarray(mesh.vertex_normals)
+        tri = np.asarray(mesh.triangles)[q["primitive_ids"].numpy().astype(np.int64)]
+        uv = q["primitive_uvs"].numpy().astype(float)
+        w = np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1)
+        tri_n = np.einsum("nk,nkd->nd", w, vn[tri])
     dist = np.linalg.norm(cp - p, axis=1)
     near = dist <= params.surface_max_distance_m
     out = cp[near] if params.project_to_surface else p[near]
