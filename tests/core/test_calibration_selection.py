@@ -120,7 +120,7 @@ def test_a_pose_that_sees_only_the_table_is_set_aside(clutter):
 def test_a_degenerate_pose_set_is_still_refused_with_clutter_in_view():
     """Poses taught without any tilt or yaw: every scan plane parallel. The degeneracy check
     refuses it before any selection, as it did before."""
-    scene = simcap.calibration_scene(CLUTTER, None, np.eye(4), simcap.true_board_T_B(CLUTTER))
+    scene = simcap.calibration_scene(CLUTTER, simcap.true_board_T_B(CLUTTER))[2]
     board = simcap.true_board_T_B(CLUTTER)
     poses = simcap.taught_calibration_poses(scene, board, T_TRUE, n=12, seed=1, tilt_deg=0.0, yaw_deg=0.0)
     cap = {"tcp_poses": poses, "pose_index": np.repeat(np.arange(12, dtype=np.int32), 10),

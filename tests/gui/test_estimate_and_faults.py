@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 
-from echogui.gui.steps import StepState
+from echogui.workflow.steps import StepState
 from gui_helpers import make_session, simulated_session
 
 
@@ -58,43 +58,26 @@ def test_cancel_estimate(window, qtbot, tmp_path):
 
 
 def test_device_faults_give_one_clear_message_each(window, qtbot):
-    from echogui.gui.session_controller import DeviceSet
+    from echogui.workflow.status import DeviceStatus, LidarStatus, RobotStatus
 
-    c = window.controller
-    c.devices = DeviceSet()  # snapshots are fed in by hand below (the monitor would poll devices)
-    ok = {"robot": {"connected": True, "robot_mode": "RUNNING", "safety_mode": "NORMAL",
-                    "T_B_C": np.eye(4)}, "lidar": {"connected": True, "scanning": False}}
-    c._on_status(ok)
+    c = window.controller  # snapshots are fed in by hand (no devices: the monitor would poll them)
+    robot = RobotStatus(True, "RUNNING", "NORMAL", T_B_C=np.eye(4))
+    ok = DeviceStatus(0.0, LidarStatus(True, scanning=False), robot)
+    c.show_status(ok)
     assert not window.banner.isVisible()
-    unplugged = {"robot": ok["robot"], "lidar": {"connected": False, "error": "serial port vanished"}}
-    c._on_status(unplugged)
+    unplugged = DeviceStatus(0.1, LidarStatus(False, error="serial port vanished"), robot)
+    c.show_status(unplugged)
     assert window.banner.isVisible() and "LiDAR" in window.banner_label.text()
     assert "unplugged" in window.banner_label.text()
     n = len(window.error_boxes)
-    c._on_status(unplugged)  # the same fault at the next poll: no second dialog
+    c.show_status(unplugged)  # the same fault at the next poll: no second dialog
     assert len(window.error_boxes) == n
-    pstop = {"robot": {**ok["robot"], "protective_stop": True, "safety_mode": "PROTECTIVE_STOP"}, "lidar": ok["lidar"]}
-    c._on_status(pstop)
+    pstop = DeviceStatus(0.2, ok.lidar, RobotStatus(True, "RUNNING", "PROTECTIVE_STOP", protective_stop=True,
+                                                    T_B_C=np.eye(4)))
+    c.show_status(pstop)
     assert "Protective stop" in window.banner_label.text()
     assert "PROTECTIVE_STOP" in window.status_area.robot.text()
     assert window.pages["connect"].recover_button.isVisibleTo(window.pages["connect"])  # a way out is offered
     # the app stays usable: STOP still works
     with qtbot.waitSignal(window.stop_requested, timeout=1000):
         window.stop_button.click()
-    c.devices = None
-
-
-def test_method_line_says_whether_the_shape_model_moved_the_point():
-    from echogui.gui.pages.estimate import method_text
-
-    used = {"method": "ours", "registration_info": {"best_atlas": "male_heavy", "shape_model": {
-        "used": True, "rms_m": 0.0022, "shift_m": 0.0094}}}
-    assert method_text(used) == ("Method ours: best atlas male_heavy; shape model fitted (2.2 mm off the scan), "
-                                 "point moved 9.4 mm from the atlases'")
-    refused = {"method": "ours", "registration_info": {"best_atlas": "template:male", "shape_model": {
-        "used": False, "reason": "only 12 model/scan pairs within 8 mm"}}}
-    assert method_text(refused).endswith("shape model not used: only 12 model/scan pairs within 8 mm")
-    assert method_text({"method": "paper", "registration_info": {}}) == "Method paper"
-    assert method_text({"method": "multiatlas", "registration_info": {"best_atlas": "x"}}) == \
-        "Method multiatlas: best atlas x"
-    assert method_text({}) == ""

@@ -134,13 +134,14 @@ class C1Sensor:
 
     # ---------------------------------------------------------------- ranging
 
-    def measure(self, T_B_L: np.ndarray, angle_deg: np.ndarray):
+    def measure(self, T_B_L: np.ndarray, angle_deg: np.ndarray, t: np.ndarray | None = None):
         """(range_m (N,) float64, quality (N,) uint8) for beams from LiDAR poses T_B_L (N,4,4)
-        (or one (4,4) for all) at reported angles angle_deg (N,)."""
-        r, q, _ = self.measure_with_truth(T_B_L, angle_deg)
+        (or one (4,4) for all) at reported angles angle_deg (N,); `t` (N,): the emission
+        times, which a scene with a moving (breathing) body needs."""
+        r, q, _ = self.measure_with_truth(T_B_L, angle_deg, t)
         return r, q
 
-    def measure_with_truth(self, T_B_L: np.ndarray, angle_deg: np.ndarray):
+    def measure_with_truth(self, T_B_L: np.ndarray, angle_deg: np.ndarray, t: np.ndarray | None = None):
         """`measure` plus what only a simulator knows, per sample: {"geometry": the hit
         geometry's index into the scene's names (-1 a miss), "mixed": a mixed pixel,
         "outlier": an outlier, "hit_B": the centre ray's noise-free hit point in {B} (NaN
@@ -176,8 +177,9 @@ class C1Sensor:
             d_L = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], axis=1)
             return np.einsum("nij,nj->ni", R, d_L)
 
+        times = None if t is None else np.tile(np.asarray(t, dtype=float).reshape(-1), 3)
         hits = self.scene.cast(np.concatenate([o, o, o]),
-                               np.concatenate([dirs(fire), dirs(fire - half), dirs(fire + half)]))
+                               np.concatenate([dirs(fire), dirs(fire - half), dirs(fire + half)]), times)
         r_c = hits.distance_m[:n]
         r_a = hits.distance_m[n:2 * n]
         r_b = hits.distance_m[2 * n:]
@@ -218,5 +220,5 @@ class C1Sensor:
     def scan_with_truth(self, t0: float, t1: float, T_B_L_at):
         """`scan` plus the per-sample truth of `measure_with_truth`."""
         t, angle, start = self.sample_times(t0, t1)
-        r, q, truth = self.measure_with_truth(T_B_L_at(t), angle)
+        r, q, truth = self.measure_with_truth(T_B_L_at(t), angle, t)
         return t, angle, r, q, start, truth

@@ -2,18 +2,13 @@
 
 from __future__ import annotations
 
-from functools import partial
-
 import numpy as np
 from PySide6.QtCore import Slot
 from PySide6.QtWidgets import QHBoxLayout, QProgressBar, QPushButton
 
-from echogui.gui import tasks
+from echogui.gui.workers import Step
+from echogui.workflow.sweeps import PlannedSweeps, SweepRun, plan_sweeps, run_sweeps
 from echogui.gui.pages.base import Page, ThrottledText, wrapped_label
-
-MODULES = {"sweep planning": "echogui.core.planning", "acquisition": "echogui.devices.acquisition",
-           "reconstruction": "echogui.core.reconstruction"}
-
 
 class SweepsPage(Page):
     step = "sweeps"
@@ -46,15 +41,11 @@ class SweepsPage(Page):
         self._points_text = ThrottledText(self.points_label, hz=2.0)
         self.layout_.addStretch(1)
         self.plan = None
-        self._plan_runner = self.runner("plan")
-        self._plan_runner.finished.connect(self._on_planned)
-        self._plan_runner.failed.connect(self._on_plan_failed)
-        self._sweep_runner = self.runner("sweep")
-        self._sweep_runner.progress.connect(self._on_progress)
-        self._sweep_runner.data.connect(self._on_points)
-        self._sweep_runner.finished.connect(self._on_finished)
-        self._sweep_runner.failed.connect(self._on_failed)
-        self._sweep_runner.cancelled.connect(self._on_cancelled)
+        self._plan_runner = self.runner("plan", finished=self._on_planned, failed=self._on_plan_failed)
+        self._sweep_runner = self.runner("sweep",
+                                         progress=self._on_progress, data=self._on_points,
+                                         finished=self._on_finished, failed=self._on_failed,
+                                         cancelled=self._on_cancelled)
         for r in (self._plan_runner, self._sweep_runner):
             r.done.connect(self._refresh)
         self.plan_button.clicked.connect(self.start_plan)
@@ -77,18 +68,13 @@ class SweepsPage(Page):
         self.points_label.setText("")
         self._refresh()
 
-    def missing(self) -> list[str]:
-        return tasks.missing_modules(MODULES)
-
     @Slot()
     def _refresh(self, *_):
-        missing = self.missing()
-        self.show_unavailable(missing)
         c = self.controller
-        can = c.connected and c.calibration is not None and not missing
+        can = c.connected and c.calibration is not None
         busy = self.busy
         self.plan_button.setEnabled(can and not busy)
-        approved = self.plan is not None and all(ok for ok, _ in self.plan.verdicts)
+        approved = self.plan is not None and self.plan.all_approved
         self.start_button.setEnabled(can and approved and not busy)
         self.abort_button.setEnabled(self._sweep_runner.running)
         if c.raw_cloud is not None and not busy:
@@ -106,18 +92,20 @@ class SweepsPage(Page):
             return
         self.plan = None  # the robot or the calibration may have changed since the last plan
         self.verdict.setText("Planning…")
-        self._plan_runner.start(partial(tasks.plan_sweeps, c.devices, np.asarray(c.calibration.T_C_L), c.settings))
+        o, T_C_L = c.settings.exam_options(), np.asarray(c.calibration.T_C_L)
+        self._plan_runner.start(lambda _ctx: plan_sweeps(c.devices, T_C_L, clearance_m=o.clearance_m,
+                                                         speed_m_s=o.sweep_speed_m_s, params=o.acquisition))
         self._refresh()
 
     @Slot(object)
-    def _on_planned(self, plan) -> None:
+    def _on_planned(self, plan: PlannedSweeps) -> None:
         self.plan = plan
         lines = []
         for i, (path, (ok, reasons)) in enumerate(zip(plan.paths, plan.verdicts)):
             a, b = np.asarray(path.T_start)[:3, 3], np.asarray(path.T_end)[:3, 3]
             length = 1000.0 * np.linalg.norm(b - a)
             text = "approved" if ok else "REFUSED: " + "; ".join(reasons)
-            lines.append(f"Sweep {i + 1}: {length:.0f} mm at {1000 * getattr(path, 'speed_m_s', 0):.0f} mm/s — {text}")
+            lines.append(f"Sweep {i + 1}: {length:.0f} mm at {1000 * path.speed_m_s:.0f} mm/s — {text}")
         self.verdict.setText("<br>".join(lines))
         if self.viewport is not None:
             ends = [(np.asarray(p.T_start)[:3, 3], np.asarray(p.T_end)[:3, 3], ok)
@@ -144,7 +132,6 @@ class SweepsPage(Page):
         c = self.controller
         if self.busy or self.plan is None:
             return
-        surface = self.surface_points()
         try:
             session = c.ensure_session()
         except Exception as exc:
@@ -155,10 +142,10 @@ class SweepsPage(Page):
             self.viewport.clear_live_points()
         self.progress.setValue(0)
         self.progress.show()
-        stop = c.new_stop_event()
-        fn = partial(tasks.run_sweeps, c.devices, session, self.plan.paths, np.asarray(c.calibration.T_C_L), stop,
-                     settings=c.settings, retreat=retreat, surface_points=surface)
-        self._sweep_runner.start(fn)
+        self._sweep_runner.start(Step(run_sweeps, c.devices, session, self.plan.paths,
+                                      np.asarray(c.calibration.T_C_L), params=c.settings.acquisition_params(),
+                                      retreat=retreat, surface_points=c.surface_points(),
+                                      stop=c.new_stop_event(), live_data="on_points"))
         self._refresh()
 
     @Slot()
@@ -188,7 +175,7 @@ class SweepsPage(Page):
         self._points_text.stop()
 
     @Slot(object)
-    def _on_finished(self, run) -> None:
+    def _on_finished(self, run: SweepRun) -> None:
         self._points_text.stop()
         c = self.controller
         c.set_sweeps(run.sweeps, run.complete)
@@ -212,9 +199,7 @@ class SweepsPage(Page):
     @Slot(str)
     def _on_failed(self, message: str) -> None:
         self.progress.hide()
-        self.progress_label.setText(f"Sweeps failed: {message}")
-        self.controller.set_failed("sweeps", message)
-        self.controller.error.emit("Sweeps failed", message)
+        self.report_failure("Sweeps failed", message, self.progress_label, "Sweeps failed")
 
     @Slot()
     def _on_cancelled(self) -> None:
