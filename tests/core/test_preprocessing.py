@@ -27,7 +27,7 @@ def male_result(male_raw):
 
 def test_stages_are_recorded_in_order_with_counts(male_result):
     names = [s.name for s in male_result.stages]
-    assert names == ["input", "voxel", "bed", "sor", "ror", "body", "poisson", "surface"]
+    assert names == ["input", "voxel", "bed", "sor", "ror", "body", "surface"]
     for s in male_result.stages:
         assert s.count == len(s.points) and s.elapsed_s >= 0
     c = male_result.counts()

@@ -36,6 +36,7 @@ from scipy.spatial import cKDTree
 
 from echogui.core.errors import InputError
 from echogui.core.geometry import parse_axis
+from echogui.core.surface_fit import SurfaceFitParams, fit_surface
 
 
 @dataclass(frozen=True)
@@ -68,7 +69,14 @@ class PreprocessParams:
     dbscan_eps_m: float = 0.015
     dbscan_min_points: int = 10
     min_body_points: int = 300
-    # Poisson
+    # The surface: "quadrics" (core.surface_fit: robust local quadrics, every body point moved
+    # onto them) or "poisson" (the paper's screened Poisson mesh, points projected onto it).
+    # On Table II (benchmarks/accuracy.py; chest region, unaligned, 1.5x the C1's noise at
+    # the farthest stand-off) quadrics: RMSE 0.9-1.0 mm, e95 1.9-2.0 mm, normal at the PMI
+    # 3 deg median, 0.15 s CPU; Poisson: 1.4-1.5 mm, 2.7-3.1 mm, 15 deg (its facets), 0.45 s.
+    surface_method: str = "quadrics"
+    surface_fit: SurfaceFitParams = SurfaceFitParams()
+    # Poisson (surface_method "poisson")
     normal_radius_m: float = 0.02
     normal_max_nn: int = 30
     # The Poisson surface is the denoiser: its finest cells set how far it averages. Depth 6
@@ -111,6 +119,10 @@ class PreprocessResult:
     mesh_vertices: np.ndarray | None = None
     mesh_triangles: np.ndarray | None = None
     bed_plane: np.ndarray | None = None  # (a,b,c,d), n·x + d = 0, n toward anterior
+    # "quadrics": the fit's nodes (K,3) and each output point's signed distance before it
+    # was moved onto the surface (its range noise, as the fit saw it)
+    surface_nodes: np.ndarray | None = None
+    surface_residual_m: np.ndarray | None = None
 
     def stage(self, name: str) -> Stage:
         for s in self.stages:
@@ -309,6 +321,27 @@ def preprocess(points: np.ndarray, params: PreprocessParams = PreprocessParams()
     record("body", p, t0, n_clusters=int(labels.max() + 1))
 
     t0 = time.perf_counter()
+    if params.surface_method == "poisson":
+        out, nrm, mesh = _poisson_surface(p, anterior, params, record, source)
+        return PreprocessResult(stages=stages, points=out, normals=nrm, mesh_vertices=np.asarray(mesh.vertices),
+                                mesh_triangles=np.asarray(mesh.triangles), bed_plane=plane)
+    if params.surface_method != "quadrics":
+        raise ValueError(f"unknown surface method {params.surface_method!r} (quadrics, poisson)")
+    fit = fit_surface(p, anterior, params.surface_fit)
+    if len(fit.points) < params.min_body_points:
+        raise InputError(f"only {len(fit.points)} body points lie on a fitted surface: no body in the cloud", source)
+    res = np.abs(fit.residual_m[fit.keep])
+    record("surface", fit.points, t0, nodes=int(len(fit.nodes)), dropped=int((~fit.keep).sum()),
+           median_distance_m=float(np.median(res)), median_sigma_m=float(np.median(fit.sigma_m[fit.keep])))
+    return PreprocessResult(stages=stages, points=fit.points, normals=fit.normals, bed_plane=plane,
+                            surface_nodes=fit.nodes, surface_residual_m=fit.residual_m[fit.keep])
+
+
+def _poisson_surface(p, anterior, params, record, source):
+    """The paper's surface: screened Poisson, trimmed, the body points projected onto it."""
+    import open3d as o3d
+
+    t0 = time.perf_counter()
     body = _pcd(p)
     body.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(params.normal_radius_m, params.normal_max_nn))
     body.orient_normals_to_align_with_direction(anterior)
@@ -348,5 +381,4 @@ def preprocess(points: np.ndarray, params: PreprocessParams = PreprocessParams()
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
     nrm[nrm @ anterior < 0] *= -1
     record("surface", out, t0, median_distance_m=float(np.median(dist)), dropped=int((~near).sum()))
-    return PreprocessResult(stages=stages, points=out, normals=nrm, mesh_vertices=np.asarray(mesh.vertices),
-                            mesh_triangles=np.asarray(mesh.triangles), bed_plane=plane)
+    return out, nrm, mesh
