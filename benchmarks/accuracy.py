@@ -94,7 +94,7 @@ def capture(name, seed, shift, yaw, clearance, tilts=(12.0, -12.0)):
     return np.asarray(raw.points), truth
 
 
-def run_trials(phantoms, n_trials, methods, templates, trial_set=0):
+def run_trials(phantoms, n_trials, methods, templates, trial_set=0, pre_params=PreprocessParams()):
     rows = {m: [] for m in methods}
     log = []
     for i, name in enumerate(phantoms):
@@ -111,7 +111,7 @@ def run_trials(phantoms, n_trials, methods, templates, trial_set=0):
             t_sim = time.perf_counter() - t0
             gt = np.asarray(truth["pmi_B"])
             t0 = time.perf_counter()
-            pre = preprocess(raw, PreprocessParams())
+            pre = preprocess(raw, pre_params)
             t_pre = time.perf_counter() - t0
             for m in methods:
                 t0 = time.perf_counter()
@@ -146,9 +146,9 @@ def run_trials(phantoms, n_trials, methods, templates, trial_set=0):
 # Table II, as issue 11 measures it: the chest region without alignment, 10 seeded captures
 # (5 male, 5 female mannequins) at the bedside defaults and at the farthest stand-off.
 SURFACE_CONFIGS = (("bedside defaults", 0.10, (12.0, -12.0)), ("farthest stand-off", 0.30, (12.0, -12.0)))
-# The preprocessing (the default) and, for the record, the Poisson surface at ~20 mm cells
-# (PreprocessParams.poisson_cell_m: a better surface, a worse estimate; see there).
-SURFACE_VARIANTS = (("preprocessed", PreprocessParams()), ("20 mm cells", PreprocessParams(poisson_cell_m=0.02)))
+# The preprocessing (the default: robust local quadrics) and, for the record, the paper's
+# Poisson surface it replaced (PreprocessParams.surface_method).
+SURFACE_VARIANTS = (("preprocessed", PreprocessParams()), ("poisson", PreprocessParams(surface_method="poisson")))
 PREVIOUS_PROBE = ProbePoseParams(normal_radius_m=0.0)  # the paper's k = 30 nearest points
 # The paper's Table II (mannequins, FGR + ICP aligned; N = 10).
 PAPER_TABLE_II = {"f_icp": 0.976, "e_icp_m": 0.00282, "c_l": 0.968, "e_rmse_m": 0.00278, "e95_m": 0.00486}
@@ -324,6 +324,8 @@ def main(argv=None):
     ap.add_argument("--surface-only", action="store_true", help="only Table II (no trials)")
     ap.add_argument("--surface-sensor", choices=("doc", "harsh"), default="doc",
                     help="Table II's sensor model: rplidar-c1.md's, or a harsher one (see sensor_model)")
+    ap.add_argument("--surface-method", choices=("quadrics", "poisson"), default="quadrics",
+                    help="the trials' preprocessing surface (PreprocessParams.surface_method)")
     ap.add_argument("--trial-set", type=int, default=0,
                     help="0: the trials the settings were chosen on; N > 0: fresh seeds, placements and noise")
     ap.add_argument("--population", choices=("tune", "validate", "test"), default=None,
@@ -355,7 +357,8 @@ def main(argv=None):
         print(f"\n-> {out}/surface.json", file=sys.stderr)
         return 0
     print(f"{len(phantoms)} phantoms x {args.trials} trials, methods {methods}", file=sys.stderr)
-    rows, log = run_trials(phantoms, args.trials, methods, templates, args.trial_set)
+    rows, log = run_trials(phantoms, args.trials, methods, templates, args.trial_set,
+                           PreprocessParams(surface_method=args.surface_method))
     summary = {}
     for m in methods:
         with open(out / f"TRIALS_{m}.csv", "w", newline="") as fh:

@@ -169,3 +169,22 @@ def test_the_surface_is_denoised_in_the_chest_region_without_losing_coverage():
     veil = (d_scene > 0.010) & (raw[:, 2] > sb.BED_TOP_Z + 0.015)
     assert veil.sum() > 200
     assert np.max(_scene_distance([torso], res.points)) < 0.006
+
+
+def test_the_paper_s_poisson_surface_is_still_available(male_raw, male_result):
+    res = preprocess(male_raw, PreprocessParams(surface_method="poisson"))
+    assert [s.name for s in res.stages][-2:] == ["poisson", "surface"]
+    assert res.mesh_triangles is not None and len(res.mesh_triangles) > 100
+    torso = sb.torso_mesh(sb.MALE, step=0.002)
+    rmse = lambda pts: float(np.sqrt(np.mean(_distance_to(torso, pts) ** 2)))  # noqa: E731
+    # the fitted quadrics are the closer surface of the two
+    assert rmse(male_result.points) < rmse(res.points) < 0.002
+    with pytest.raises(ValueError, match="surface method"):
+        preprocess(male_raw, PreprocessParams(surface_method="spline"))
+
+
+def test_the_surface_stage_reports_what_the_fit_did(male_result):
+    info = male_result.stage("surface").info
+    assert 0.0005 < info["median_distance_m"] < 0.005 and 0.001 <= info["median_sigma_m"] < 0.006
+    assert info["nodes"] > 100 and info["dropped"] >= 0
+    assert male_result.surface_residual_m.shape == (len(male_result.points),)

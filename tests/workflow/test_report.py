@@ -44,3 +44,26 @@ def test_the_age_of_a_calibration_file(tmp_path):
     f.write_text("not json")
     assert calibration_age_text(f) == "age unknown"
     assert calibration_age_text(tmp_path / "missing.json") == "age unknown"
+
+
+def test_the_clutter_line_names_the_poses_and_the_shares():
+    from echogui.workflow.report import clutter_text
+
+    assert clutter_text([], 20) == ""
+    clutter = [{"pose": k, "share": s, "other_surfaces": o, "edge": e, "sector_returns": n}
+               for k, s, o, e, n in ((0, 0.10, 50, 10, 600), (3, 0.40, 230, 10, 600), (7, 0.05, 20, 10, 600))]
+    text = clutter_text(clutter, 20, most=2)
+    assert text.startswith("Clutter set aside in 3 of 20 poses: 18 % of their returns (300 on other surfaces, "
+                           "30 at the board's edges)")
+    assert text.endswith("most in pose 4 40 %, pose 1 10 % and 1 more")
+
+
+def test_the_surface_line_says_how_far_the_returns_moved():
+    from echogui.core.preprocessing import Stage
+    from echogui.workflow.report import surface_text
+
+    st = Stage("surface", np.zeros((1234, 3)), 1234, 0.1,
+               {"median_distance_m": 0.0021, "median_sigma_m": 0.0028, "dropped": 17})
+    assert surface_text(st) == ("Denoised surface: 1,234 returns moved onto the fitted skin, by 2.1 mm median "
+                                "(local noise 2.8 mm); 17 off the surface dropped")
+    assert surface_text(Stage("body", np.zeros((1, 3)), 1, 0.0)) == ""

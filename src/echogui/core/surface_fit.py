@@ -5,13 +5,15 @@ A LiDAR return is the skin plus range noise along the ray (the C1: 2 mm + 0.2 %,
 at a 0.5 m stand-off) and, at depth edges, mixed pixels between two surfaces. Here the skin
 is estimated where the data are and nowhere else:
 
-1. nodes: the body points' means on a `node_m` grid (one node per occupied cell);
+1. nodes: the body points' means on a `node_m` grid (one node per cell that holds a
+   surface's worth of returns, not a stray one);
 2. at each node, a quadric height field z = f(x, y) in the node's local frame (x, y along
    the tangent plane of the weighted PCA of its neighbours, z along the normal), fitted by
    weighted least squares over the points within `radius_m` (Gaussian weights), `iterations`
    fits, each after the first with Cauchy weights on the residuals in units of the
    node's robust scale (1.4826 MAD): a returned mixed pixel, a residual outlier, the edge of
-   an arm lying next to the flank weigh little;
+   an arm lying next to the flank weigh little; no quadric where the returns are too few or
+   far sparser than elsewhere (scattered returns are no surface);
 3. each point: its `blend` nearest nodes' surfaces, the point moved onto each along that
    node's normal, the results blended with Gaussian weights of the distance to the nodes
    (no seams between neighbourhoods); its normal from the quadrics' gradients, blended
@@ -48,6 +50,9 @@ class SurfaceFitParams:
     # those within the nearest 96 (128 measured the same for 0.05 s more)
     max_neighbours: int = 96
     min_neighbours: int = 12      # fewer: no quadric (6 parameters) worth fitting
+    # ... nor in a cell or neighbourhood this much sparser than the median's: scattered
+    # returns (a veil of mixed pixels behind the outline) are no surface to fit.
+    min_density_ratio: float = 0.25
     iterations: int = 2           # fits: the first weighted, then one Cauchy re-weighting (3: the same)
     cauchy_c: float = 2.5         # in robust scales: ~95 % efficiency on Gaussian noise
     sigma_floor_m: float = 0.001  # no scale below the C1's range quantisation and bias
@@ -66,12 +71,13 @@ class SurfaceFit:
     nodes: np.ndarray      # (K,3) node positions (where a quadric was fitted)
 
 
-def _grid_means(points: np.ndarray, cell: float) -> np.ndarray:
+def _grid_means(points: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
+    """(means (C,3), counts (C,)) of the points in each occupied `cell` of a grid."""
     key = np.floor(points / cell).astype(np.int64)
     _, inv = np.unique(key, axis=0, return_inverse=True)
     inv = inv.reshape(-1)
     cnt = np.bincount(inv)
-    return np.stack([np.bincount(inv, points[:, i]) for i in range(3)], axis=1) / cnt[:, None]
+    return np.stack([np.bincount(inv, points[:, i]) for i in range(3)], axis=1) / cnt[:, None], cnt
 
 
 def _tangent_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -81,20 +87,30 @@ def _tangent_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return u, np.cross(n, u)
 
 
+def _nothing(P: np.ndarray, nodes: np.ndarray) -> SurfaceFit:
+    return SurfaceFit(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(len(P), bool), np.full(len(P), np.inf),
+                      np.full(len(P), np.nan), nodes)
+
+
 def fit_surface(points: np.ndarray, outward: np.ndarray, params: SurfaceFitParams = SurfaceFitParams()) -> SurfaceFit:
     """Robust local quadrics through `points` (N,3), normals turned toward `outward` (3,)."""
     P = np.asarray(points, dtype=float)
     outward = np.asarray(outward, dtype=float)
     p = params
-    nodes = _grid_means(P, p.node_m)
+    nodes, in_cell = _grid_means(P, p.node_m)
+    # A node only where the returns are dense: a cell holding a stray return or two of a veil
+    # would centre a neighbourhood on the veil, whose Gaussian weights then favour it.
+    nodes = nodes[in_cell >= max(2.0, p.min_density_ratio * np.median(in_cell))]
+    if len(nodes) == 0:
+        return _nothing(P, nodes)
     d, idx = cKDTree(P).query(nodes, k=min(p.max_neighbours, len(P)), distance_upper_bound=p.radius_m)
     d, idx = d.reshape(len(nodes), -1), idx.reshape(len(nodes), -1)
     valid = np.isfinite(d)
-    ok = valid.sum(axis=1) >= p.min_neighbours
+    count = valid.sum(axis=1)
+    ok = count >= max(p.min_neighbours, p.min_density_ratio * np.median(count))
     nodes, d, idx, valid = nodes[ok], d[ok], idx[ok], valid[ok]
     if len(nodes) == 0:
-        return SurfaceFit(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(len(P), bool), np.full(len(P), np.inf),
-                          np.full(len(P), np.nan), nodes)
+        return _nothing(P, nodes)
     Q = P[np.where(valid, idx, 0)] - nodes[:, None, :]
     w0 = np.where(valid, np.exp(-(d / (0.5 * p.radius_m)) ** 2), 0.0)
     # The node's frame: the weighted PCA of its neighbourhood.

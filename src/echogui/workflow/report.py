@@ -86,3 +86,36 @@ def pose_rows(pose: dict, T_pre: np.ndarray | None) -> list[tuple[str, str]]:
     rows.append(("template / scale / fitness",
                  f"{pose.get('template')} / {number(pose.get('scale'), 2)} / {number(pose.get('fitness'), 3)}"))
     return rows
+
+
+def clutter_text(clutter: list[dict], n_poses: int, most: int = 5) -> str:
+    """Which calibration poses had returns set aside as not the board (other surfaces in the
+    sector: a table, the floor; mixed pixels at the board's edges) and how much, from
+    `CalibrationResult.clutter_poses()`; poses numbered from 1, as the operator taught them.
+    Empty when none had any. The `most` largest shares are named, the rest counted."""
+    if not clutter:
+        return ""
+    other = sum(int(c["other_surfaces"]) for c in clutter)
+    edge = sum(int(c["edge"]) for c in clutter)
+    total = sum(int(c["sector_returns"]) for c in clutter)
+    ranked = sorted(clutter, key=lambda c: (-c["share"], c["pose"]))
+    named = ", ".join(f"pose {c['pose'] + 1} {100 * c['share']:.0f} %" for c in ranked[:most])
+    rest = f" and {len(ranked) - most} more" if len(ranked) > most else ""
+    return (f"Clutter set aside in {len(clutter)} of {n_poses} poses: {100 * (other + edge) / max(total, 1):.0f} % "
+            f"of their returns ({other:,} on other surfaces, {edge:,} at the board's edges); "
+            f"most in {named}{rest}")
+
+
+def surface_text(stage) -> str:
+    """What the preprocessing's surface stage did, in one line: how many returns lie on the
+    fitted surface, how far they were moved onto it (the range noise taken out) and how many
+    were dropped as off it (mixed pixels behind the body's outline, residual outliers).
+    Empty for a stage without those figures."""
+    info = getattr(stage, "info", None) or {}
+    if getattr(stage, "name", "") != "surface" or "median_distance_m" not in info:
+        return ""
+    text = (f"Denoised surface: {stage.count:,} returns moved onto the fitted skin, by "
+            f"{number(1000 * info['median_distance_m'], 1)} mm median")
+    if "median_sigma_m" in info:
+        text += f" (local noise {number(1000 * info['median_sigma_m'], 1)} mm)"
+    return text + f"; {int(info.get('dropped', 0)):,} off the surface dropped"

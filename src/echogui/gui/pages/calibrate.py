@@ -12,7 +12,7 @@ from echogui.core.calibration import CalibrationResult, DiversityReport, load_ca
 from echogui.core.planning import DEFAULT_LAYOUT
 from echogui.gui.workers import Step
 from echogui.workflow.calibrate import CalibrationRun, board_points_B, calibrate
-from echogui.workflow.report import calibration_age_text
+from echogui.workflow.report import calibration_age_text, clutter_text
 from echogui.gui.pages.base import Page, wrapped_label
 from echogui.gui.plots import CalibrationPlots
 
@@ -123,6 +123,9 @@ class CalibratePage(Page):
         ]
         if outliers:
             lines.append(f"Outlier poses left out: {', '.join(str(i + 1) for i in outliers)}")
+        clutter = clutter_text(result.clutter_poses(), len(result.per_pose_rms_m))
+        if clutter:
+            lines.append(clutter)
         lines.append("Pose diversity: " + ("; ".join(findings) if findings else "no degeneracy found"))
         self.report.setText("<br>".join(lines))
 

@@ -21,17 +21,18 @@ from PySide6.QtWidgets import (
 from echogui.gui.pages.base import Page, wrapped_label
 from echogui.gui.workers import Step
 from echogui.workflow.estimate import estimate_params, run_estimate
-from echogui.workflow.report import method_text, number
+from echogui.workflow.report import method_text, number, surface_text
 
 AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
-LAYERS = (("raw", "raw cloud"), ("preprocessed", "preprocessed"), ("aligned_template", "aligned template"),
+LAYERS = (("raw", "raw cloud"), ("preprocessed", "denoised surface"), ("aligned_template", "aligned template"),
           ("shape_model", "fitted shape model"), ("probe", "p_S, normal and probe frame"))
 
 
 class EstimatePage(Page):
     step = "estimate"
     title = "Estimate"
-    help_text = ("Preprocess the raw cloud (voxel, outlier removal, clustering, Poisson trim), register the "
+    help_text = ("Preprocess the raw cloud (voxel, bed, outlier removal, clustering, then the chest surface "
+                 "fitted by robust local quadrics, every return moved onto it), register the "
                  "annotated chest atlases, fit the chest shape model, and take p_S with its normal. Runs in "
                  "the background; each stage can be shown in the 3D view.")
 
@@ -197,6 +198,9 @@ class EstimatePage(Page):
         stages = r.preprocess.stages if r is not None else None
         if stages:
             lines.append("Preprocessing: " + " → ".join(f"{s.name} {s.count:,}" for s in stages))
+            surface = surface_text(stages[-1])
+            if surface:
+                lines.append(surface)
         self.results.setText("<br>".join(lines))
         self._update_scene()
 
