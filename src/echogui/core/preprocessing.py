@@ -12,18 +12,23 @@ Stages, each kept with its output and count so the GUI can show every step:
 4. ``sor``/``ror`` statistical, then radius outlier removal (floating returns, outliers).
 5. ``body``       DBSCAN; the body is the cluster with the largest count x anterior extent
                   (arms on the bed are low and smaller; leftovers of the bed are flat).
-6. ``poisson``    screened Poisson reconstruction (n_threads=1 for bit-identical output),
-                  trimmed twice: vertices below a density quantile, then vertices farther
-                  than ``trim_distance_m`` from any body point (the paper's signed-distance
-                  trimming: Poisson closes the surface where there is no data).
-7. ``surface``    the cleaned cloud: body points within ``surface_max_distance_m`` of the
-                  trimmed mesh, *projected onto it*. Projection keeps the LiDAR's sampling
-                  (one output point per measured point, nothing invented beyond the data)
-                  while replacing range noise (σ ≈ 2–3 mm for the C1) by the Poisson
-                  surface's smoothing; points far from the mesh are residual outliers.
+6. ``surface``    the denoised chest surface (core.surface_fit): robust local quadrics
+                  fitted to the body points, every point moved onto them along the
+                  surface normal, its normal from the fit; returns off the surface (the veil
+                  of mixed pixels behind the body's outline, residual outliers) dropped. One
+                  output point per kept measured point: the LiDAR's sampling and coverage
+                  stay, nothing is invented beyond the data, and the range noise (sigma
+                  2-4 mm for the C1 at these stand-offs) is replaced by the fit's (< 1 mm).
+
+With ``surface_method="poisson"`` (the paper's II-C) stage 6 is instead ``poisson``:
+screened Poisson reconstruction (n_threads=1 for bit-identical output), trimmed twice
+(vertices below a density quantile, then vertices farther than ``trim_distance_m`` from any
+body point), then ``surface``: the body points within ``surface_max_distance_m`` of the mesh,
+projected onto it, with its facets' normals.
 
 Everything is deterministic: no stage draws random numbers, Poisson runs on one thread and
 open3d's other stages used here are per-point (normals, outlier removal) or order-independent.
+Times (wall and process CPU) are kept per stage (`Stage.elapsed_s`, `Stage.cpu_s`).
 """
 
 from __future__ import annotations

@@ -24,6 +24,7 @@ COLOURS = {
     "probe_normal": "#e03131",
     "marker": "#be4bdb",
     "calibration_lines": "#f03e3e",
+    "calibration_set_aside": "#868e96",  # returns the fit took for other surfaces
     "path_ok": "#2f9e44",
     "path_bad": "#e03131",
     "precontact": "#fab005",

@@ -259,8 +259,8 @@ class MainWindow(QMainWindow):
         s = self.controller.session
         if self.viewport is not None:
             # what the previous examination drew does not belong to this one
-            for layer in ("paths", "live", "calibration_lines", "marker", "preprocessed", "aligned_template",
-                          "probe"):
+            for layer in ("paths", "live", "calibration_lines", "calibration_set_aside", "marker", "preprocessed",
+                          "aligned_template", "probe"):
                 self.viewport.clear_layer(layer)
             cap, cal = self.controller.calibration_capture, self.controller.calibration
             if cap is not None and cal is not None:

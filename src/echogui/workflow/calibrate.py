@@ -24,6 +24,7 @@ class CalibrationRun:
     capture: dict  # the contract calibration capture (saved to the session pose by pose)
     diversity: DiversityReport  # of the planned pose set
     board_points_B: np.ndarray  # the LiDAR lines on the board, mapped with the result
+    set_aside_points_B: np.ndarray | None = None  # the sector's returns set aside as not the board
 
 
 def plan_poses(board_T_B: np.ndarray, T_B_C_now: np.ndarray | None, n_poses: int = 20) -> np.ndarray:
@@ -53,18 +54,41 @@ def calibrate(devices: DeviceSet, session: Session, *, params: AcquisitionParams
                                 params=params)
     progress("solving", 1.0)
     result = solve(capture, CalibrationParams())
-    return CalibrationRun(result, capture, diversity, board_points_B(capture, result.T_C_L))
+    return CalibrationRun(result, capture, diversity, board_points_B(capture, result.T_C_L, used=result.residual_sample),
+                          set_aside_points_B(capture, result))
 
 
-def board_points_B(capture: dict, T_C_L: np.ndarray, max_points: int = 6000) -> np.ndarray:
-    """Each pose's in-sector returns mapped into {B}: the lines the LiDAR drew on the board."""
+def _sector_points_B(capture: dict, T_C_L: np.ndarray, select) -> np.ndarray:
     angle = np.asarray(capture["angle_deg"], float)
     rng = np.asarray(capture["range_m"], float)
     idx = np.asarray(capture["pose_index"], int)
-    keep = geometry.valid_return_mask(rng) & geometry.sector_mask(angle)
+    keep = geometry.valid_return_mask(rng) & geometry.sector_mask(angle) & select
     p_L = geometry.polar_to_lidar_points(angle[keep], rng[keep])
     T = np.asarray(capture["tcp_poses"], float)[idx[keep]] @ np.asarray(T_C_L, float)
-    p_B = np.einsum("nij,nj->ni", T[:, :3, :3], p_L) + T[:, :3, 3]
-    if len(p_B) > max_points:
-        p_B = p_B[np.linspace(0, len(p_B) - 1, max_points).astype(int)]
-    return p_B
+    return np.einsum("nij,nj->ni", T[:, :3, :3], p_L) + T[:, :3, 3]
+
+
+def _thin(p_B: np.ndarray, max_points: int) -> np.ndarray:
+    return p_B[np.linspace(0, len(p_B) - 1, max_points).astype(int)] if len(p_B) > max_points else p_B
+
+
+def board_points_B(capture: dict, T_C_L: np.ndarray, max_points: int = 6000, used=None) -> np.ndarray:
+    """Each pose's in-sector returns mapped into {B}: the lines the LiDAR drew on the board;
+    with `used` (capture indices, `CalibrationResult.residual_sample`) only those the fit used."""
+    select = np.ones(len(np.asarray(capture["range_m"])), bool)
+    if used is not None and len(used):
+        select[:] = False
+        select[np.asarray(used, int)] = True
+    return _thin(_sector_points_B(capture, T_C_L, select), max_points)
+
+
+def set_aside_points_B(capture: dict, result: CalibrationResult, max_points: int = 6000) -> np.ndarray | None:
+    """The in-sector returns of the poses used that the fit set aside as not the board (a
+    table, the floor, the board's edges), mapped with the result; None when the result does
+    not say which returns it used (one read back from a file)."""
+    used = np.asarray(result.residual_sample, int)
+    if used.size == 0:
+        return None
+    select = np.isin(np.asarray(capture["pose_index"], int), np.flatnonzero(np.asarray(result.pose_used, bool)))
+    select[used] = False
+    return _thin(_sector_points_B(capture, result.T_C_L, select), max_points)

@@ -11,7 +11,7 @@ from PySide6.QtWidgets import QCheckBox, QHBoxLayout, QProgressBar, QPushButton
 from echogui.core.calibration import CalibrationResult, DiversityReport, load_calibration
 from echogui.core.planning import DEFAULT_LAYOUT
 from echogui.gui.workers import Step
-from echogui.workflow.calibrate import CalibrationRun, board_points_B, calibrate
+from echogui.workflow.calibrate import CalibrationRun, board_points_B, calibrate, set_aside_points_B
 from echogui.workflow.report import calibration_age_text, clutter_text
 from echogui.gui.pages.base import Page, wrapped_label
 from echogui.gui.plots import CalibrationPlots
@@ -54,6 +54,7 @@ class CalibratePage(Page):
         self.layout_.addWidget(self.report)
         self.pending = None  # a computed but not yet accepted result
         self.pending_board_points = None
+        self.pending_set_aside = None
         self._runner = self.runner("calibrate",
                                    progress=self._on_progress, finished=self._on_finished, failed=self._on_failed,
                                    cancelled=self._on_cancelled)
@@ -104,9 +105,19 @@ class CalibratePage(Page):
         if self.viewport is not None:
             if self.pending_board_points is not None:
                 self.viewport.set_points("calibration_lines", self.pending_board_points, point_size=2)
+                self._show_set_aside(self.pending_set_aside)
             elif self.controller.calibration_capture is not None:
-                pts = board_points_B(self.controller.calibration_capture, result.T_C_L)
+                cap = self.controller.calibration_capture
+                pts = board_points_B(cap, result.T_C_L, used=result.residual_sample)
                 self.viewport.set_points("calibration_lines", pts, point_size=2)
+                self._show_set_aside(set_aside_points_B(cap, result))
+
+    def _show_set_aside(self, points) -> None:
+        """The returns the fit set aside as not the board, in grey beside the board's lines."""
+        if points is None or len(points) == 0:
+            self.viewport.clear_layer("calibration_set_aside")
+        else:
+            self.viewport.set_points("calibration_set_aside", points, point_size=2)
 
     def show_report(self, result: CalibrationResult, diversity: DiversityReport | None = None) -> None:
         self.plots.show_result(result.per_pose_rms_m, result.residuals_m, result.overall_rms_m, result.outlier_poses)
@@ -170,11 +181,13 @@ class CalibratePage(Page):
     def _on_finished(self, run: CalibrationRun) -> None:
         self.pending = run.result
         self.pending_board_points = run.board_points_B
+        self.pending_set_aside = run.set_aside_points_B
         self.controller.set_calibration_capture(run.capture)
         self.progress_label.setText("Calibration computed: check the report, then accept.")
         self.show_report(run.result, run.diversity)
         if self.viewport is not None and run.board_points_B is not None:
             self.viewport.set_points("calibration_lines", run.board_points_B, point_size=2)
+            self._show_set_aside(run.set_aside_points_B)
         self._refresh()
 
     @Slot(str)
