@@ -1,6 +1,7 @@
 """`echogui preprocess` and `echogui estimate` end to end on PLY files (in-process main())."""
 
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -77,7 +78,10 @@ def test_preprocess_writes_points(files, capsys):
     assert main(["preprocess", str(d / "raw.ply"), "-o", str(d / "clean.ply")]) == 0
     pts, attrs = read_cloud_ply(d / "clean.ply")
     assert 2000 < len(pts) and "normals" in attrs
-    assert "surface" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    # every stage with its time, the whole in wall and CPU time, and what the surface fit did
+    assert re.search(r"body \d+ \(\d+\.\d\d s\) -> surface \d+ \(\d+\.\d\d s\); \d+\.\d\d s \(\d+\.\d\d s CPU\)", err), err
+    assert "Denoised surface:" in err
 
 
 def _one_error_line(capsys, *words):

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-HELP = "the paper's preprocessing of a raw cloud (bed/floor/arms/outliers removed, Poisson-cleaned points)"
+HELP = ("the preprocessing of a raw cloud (bed/floor/arms/outliers removed, the points moved onto the "
+        "fitted chest surface)")
 
 
 def add_arguments(p):
@@ -26,6 +27,7 @@ def run(args) -> int:
     from echogui.core.estimate import check_axes
     from echogui.core.io import read_cloud_ply, write_cloud_ply
     from echogui.core.preprocessing import PreprocessParams, preprocess
+    from echogui.workflow.report import surface_text
 
     out = output_path(args.output)
     check_axes(args.head_axis, args.anterior_axis)
@@ -41,4 +43,7 @@ def run(args) -> int:
     total = sum(s.elapsed_s for s in res.stages)
     cpu = sum(s.cpu_s for s in res.stages)
     print(f"{counts}; {total:.2f} s ({cpu:.2f} s CPU) -> {out}", file=sys.stderr)
+    surface = surface_text(res.stages[-1])
+    if surface:
+        print(surface, file=sys.stderr)
     return 0
