@@ -24,14 +24,17 @@ selection can do; and by the RANSAC lines alone (`select_rounds=0`, the method b
 Targets: median <= 0.6 mm / 0.05 deg, worst <= 1.0 mm / 0.1 deg, true error inside 3 sigma
 in >= 19/20, median within 1.2x the oracle's.
 
-Measured (2 cores, shared machine; see the final report of issue 11 for the commands):
-- clutter, 5 revolutions: ours median 0.74 mm / 0.038 deg, the oracle 0.76 mm / 0.042 deg,
-  the lines alone 0.83 mm / 0.059 deg; ours is 0.12 mm / 0.012 deg (median) from the oracle
-  fit, the lines alone 0.45 mm / 0.027 deg. The absolute targets are below what the oracle
-  reaches on this pose design: with roll/pitch within +-25 deg the translation along the
-  probe is the weak direction (1-sigma ~0.9 mm at 5 revolutions), so no selection of these
-  returns can give a 0.6 mm median; the issue's own oracle figures (0.66, 0.81 mm) agree.
-- present: median 0.40 mm / 0.044 deg before and after the selection.
+Measured 2026-12-25 (2 cores, shared machine, `benchmarks/calibration.py`, the defaults):
+- clutter, 5 revolutions: ours median 0.97 mm / 0.069 deg, worst 2.37 mm / 0.358 deg,
+  19/20 inside 3 sigma; the oracle 0.90 mm / 0.062 deg, worst 2.47 mm / 0.272 deg; the lines
+  alone 1.97 mm / 0.147 deg, 13/20 inside 3 sigma. Ours / oracle (medians) 1.07 / 1.11; ours
+  sits 0.34 mm / 0.052 deg (median) from the oracle fit, the lines alone 2.2x the oracle.
+  The absolute targets are below what the oracle reaches on this pose design: with
+  roll/pitch within +-25 deg the translation along the probe is the weak direction (1-sigma
+  ~0.9 mm at 5 revolutions), so no selection of these returns can give a 0.6 mm median; the
+  issue's own oracle figures (0.66, 0.81 mm) agree.
+- present: median 0.40 mm / 0.044 deg before and after the selection; calibrate() CPU
+  median 0.47 s (0.28 s with the lines alone, 0.56 s when the rounds always ran three).
 """
 
 from __future__ import annotations

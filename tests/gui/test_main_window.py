@@ -27,6 +27,10 @@ class StandInCalibration:
     n_inliers: int = 2000
     degeneracy: dict = field(default_factory=lambda: {"ok": True, "findings": []})
     outlier_poses: list = field(default_factory=list)
+    residual_sample: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+
+    def clutter_poses(self, min_share: float = 0.02) -> list:
+        return []
 
 
 def raw_cloud(points):

@@ -29,6 +29,11 @@ class CalibrationParams:
     # Rounds of select -> solve after the first solve on the RANSAC lines (0: the lines
     # alone, as before). Three: the selection barely changes after the second.
     select_rounds: int = 3
+    # ... fewer when a round changes the selection by at most this share of its returns
+    # (0: only an identical one): on a clean board the second round moves 1-4 of ~20,000
+    # returns and a third only costs time (0.28 -> 0.56 s CPU for calibrate() before this);
+    # with clutter in view the second moves 20-300 of ~8,000 (> 0.1 %), so all three run.
+    select_converged_share: float = 0.001
     # Band around the plane in robust sigmas (MAD) of the pose's range residual. 4, not 3:
     # the C1's sigma grows with range (2 mm + 0.2 %), so a pose's far returns sit at up to
     # 1.5x its median sigma; at 3 the band cut their tails and cost the clean scenario 5-10 %

@@ -10,7 +10,8 @@
    "plane": a line that is not on the board) and the fit is repeated.
 5. The board's returns re-chosen by their consistency with the one fitted plane (see
    `selection`: the band around the plane, other surfaces set aside where they meet it,
-   the board's edges trimmed), then solved again, `select_rounds` times; a pose whose line
+   the board's edges trimmed), then solved again, `select_rounds` times (fewer once a round
+   changes the selection by at most `select_converged_share`); a pose whose line
    was set aside may come back when enough of its returns lie on the plane.
 6. Covariance and singular values at the solution; an ill-conditioned fit is refused.
 """
@@ -171,8 +172,10 @@ def _select_rounds(capture, tcp, xi, lines, params, check_used):
         xi = sol.x
         rms = _per_pose_rms(S.residuals(xi, prob), prob.pose, len(used))
         bad, limit = _plane_outliers(rms, params)
-        signature = tuple(np.concatenate([sel[k].sample_index for k in used]).tolist())
-        if round_ + 1 == rounds or (bad.size == 0 and (signature == prev or round_ + 1 >= params.select_rounds)):
+        signature = np.sort(np.concatenate([sel[k].sample_index for k in used]))
+        settled = prev is not None and (np.setxor1d(signature, prev, assume_unique=True).size
+                                        <= params.select_converged_share * signature.size)
+        if round_ + 1 == rounds or (bad.size == 0 and (settled or round_ + 1 >= params.select_rounds)):
             break
         for i in bad:
             excluded[used[i]] = _plane_reason(rms[i], limit, params, "board returns")
