@@ -1,12 +1,16 @@
 """Walk every step of the operator app and save PNGs to docs/screenshots/.
 
     python tools/screenshots.py [--out docs/screenshots] [--offline]
+    python tools/screenshots.py --clutter   # only 20-calibrate-clutter-set-aside, 21-estimate-denoised-surface
 
 Re-runs itself under xvfb-run when there is no X display (the 3D view needs one).
 Live mode (default): the real bedside flow on the simulated world — Connect, 20-pose
 calibration, the two sweeps with live points, estimate, review and the move to the
 pre-contact pose. Offline mode: a session made from the offline simulator's captures, opened
-with File → Open.
+with File → Open. `--clutter` (issue 11's views, the other pictures left as they are): on an
+offline session, a calibration with clutter in view (the board leaning on a side table, the
+table top and the floor in the sector, taught poses) as the calibrate page reports it after a
+run, and the estimate's denoised surface shown alone.
 Settings go to a temporary folder, never the user's.
 """
 
@@ -95,8 +99,9 @@ class Shooter:
         painter.end()
 
 
-def offline_session(parent: Path):
-    """A session from the offline simulator: calibration capture, its calibration, sweeps, raw cloud."""
+def offline_session(parent: Path, phantom: str = "standin"):
+    """A session from the offline simulator: calibration capture, its calibration, sweeps (of
+    `phantom`), raw cloud."""
     from echogui.core.calibration import CalibrationParams, calibrate
     from echogui.core.reconstruction import ReconstructionParams, reconstruct
     from echogui.core.session import Session
@@ -108,7 +113,7 @@ def offline_session(parent: Path):
     result = calibrate(cal_capture, CalibrationParams())
     s.save_calibration(result)
     T_C_L = np.asarray(result.T_C_L)
-    sweeps, _truth = simulate_sweeps(SimOptions())
+    sweeps, _truth = simulate_sweeps(SimOptions(phantom=phantom))
     s.save_sweep_capture(sweeps, complete=True)
     s.save_raw_cloud(reconstruct(sweeps, T_C_L, ReconstructionParams()))
     return s
@@ -256,6 +261,55 @@ def run_offline(sh: Shooter, session_parent: Path) -> None:
     estimate_and_review(sh, live=False)
 
 
+def run_clutter(sh: Shooter, tmp: Path) -> None:
+    """The calibrate page after a calibration with clutter in view (the board's lines as the
+    fit used them, the returns it set aside in grey, the report naming the poses), then the
+    estimate page with only the denoised surface (and p_S with its normal) shown."""
+    from echogui.core.calibration import CalibrationParams, calibrate, check_pose_diversity
+    from echogui.devices.sim.capture import SimOptions, simulate_calibration
+    from echogui.workflow.calibrate import CalibrationRun, board_points_B, set_aside_points_B
+
+    w = sh.window
+    wz = w.wizard
+    from echogui.devices.sim.scene import default_phantom_name
+
+    w.open_session(offline_session(tmp / "sessions", phantom=default_phantom_name()).path)
+    sh.pump(0.5)
+    capture, _truth = simulate_calibration(SimOptions(board_lean_deg=10.0, pose_design="taught", revolutions=5.0))
+    result = calibrate(capture, CalibrationParams())
+    run = CalibrationRun(result, capture, check_pose_diversity(np.asarray(capture["tcp_poses"])),
+                         board_points_B(capture, result.T_C_L, used=result.residual_sample),
+                         set_aside_points_B(capture, result))
+    if not wz.go_to("calibrate"):
+        raise RuntimeError("the calibrate step is not open on the offline session")
+    cal = w.pages["calibrate"]
+    cal._on_finished(run)  # what the page does when its own run finishes
+    pts = np.concatenate([run.board_points_B] + ([run.set_aside_points_B] if run.set_aside_points_B is not None
+                                                 else []))
+    w.viewport.focus_on(pts, direction=(0.6, -0.8, 0.7))
+    # not this scene's: the session's sweeps, and the layout's flat board (this one leans on a
+    # table, whose returns it would hide)
+    hidden = [k for k in ("raw", "board") if w.viewport.has_layer(k)]
+    for k in hidden:
+        w.viewport.set_visible(k, False)
+    sh.n = 19
+    sh.shot("calibrate-clutter-set-aside")
+    for k in hidden:
+        w.viewport.set_visible(k, True)
+    cal.accept_button.click()
+    if not wz.go_to("estimate"):
+        return
+    est = w.pages["estimate"]
+    est.run_button.click()
+    sh.wait(lambda: not est.busy, 900, "estimate")
+    for key, cb in est.toggles.items():
+        cb.setChecked(key in ("preprocessed", "probe"))
+    r = w.controller.estimate_result
+    if r is not None:
+        w.viewport.focus_on(np.asarray(r.preprocess.points), radius_m=0.55, direction=(0.9, -0.6, 0.7))
+    sh.shot("estimate-denoised-surface")
+
+
 def estimate_and_review(sh: Shooter, live: bool) -> None:
     w = sh.window
     c, wz = w.controller, w.wizard
@@ -292,12 +346,15 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default=str(REPO / "docs" / "screenshots"))
     p.add_argument("--offline", action="store_true", help="no simulated world: open a simulated session")
+    p.add_argument("--clutter", action="store_true",
+                   help="only the calibration with clutter set aside and the denoised surface (offline)")
     args = p.parse_args(argv)
     reexec_under_xvfb()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for old in out.glob("*.png"):
-        old.unlink()
+        if not args.clutter:
+            old.unlink()
     tmp = Path(tempfile.mkdtemp(prefix="echogui-shots-"))
     from PySide6.QtCore import QSettings
     from PySide6.QtWidgets import QApplication
@@ -316,6 +373,9 @@ def main(argv=None) -> int:
     sh = Shooter(app, window, out)
     sh.pump(0.5)
     try:
+        if args.clutter:
+            run_clutter(sh, tmp)
+            return 0
         if not args.offline:
             run_live(sh, tmp)
         else:
