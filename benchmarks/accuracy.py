@@ -27,6 +27,15 @@ Figures (2026-12-16, 11 phantoms x 3 trials, `--methods paper,ours,multiatlas,te
   template    19.9 mm   153 mm   20.3 mm            0.47       82 %       0.83 s
   atlas       16.4 mm   183 mm   28.1 mm            0.17       94 %       1.4 s
   surface, unaligned: RMSE 1.3 mm, e95 2.1 mm (male_muscular, female_muscular, 5 configs each)
+  2026-12-25, issue 11's branch, `--methods ours --no-surface`: with the quadrics surface (the
+  default) 6.8 mm mean, worst 51.0 mm, SD 8.1 mm, 97 % converged (female_heavy_large t2 not
+  converged; without it 5.4 mm); `--surface-method poisson` on the same trials 4.7 / 15.7 /
+  1.8 mm / 100 %: a regression the quadrics bring (SurfaceFitParams(min_density_ratio=0.6)
+  restored t2: 5.4 / 15.8 / 1.4 mm / 100 %, not adopted: Table II not re-measured with it).
+  Table II (`--surface-only`), quadrics (Poisson), mean over 10: doc sensor bedside RMSE 0.47
+  (0.63) mm, e95 0.93 (1.26), farthest 0.63 (0.89) / 1.22 (1.74); `--surface-sensor harsh`
+  bedside 0.71 (1.05) / 1.41 (2.09), farthest 0.98 (1.47) / 1.90 (2.92); coverage >= 98.3 %
+  of the raw cloud's; preprocessing 0.29-0.42 s CPU median on ~22,800 points.
   Fresh trials (`--methods ours,multiatlas --no-surface --trial-set N`):
     set 1: ours 4.6 / 13.8 / 1.6 mm / 100 %   multiatlas 8.2 / 22.9 / 1.6 mm / 100 %
     set 2: ours 5.2 / 16.0 / 1.3 mm / 100 %   multiatlas 8.6 / 22.1 / 1.4 mm / 100 %
