@@ -30,8 +30,10 @@ Figures (2026-12-16, 11 phantoms x 3 trials, `--methods paper,ours,multiatlas,te
   2026-12-25, issue 11's branch, `--methods ours --no-surface`: with the quadrics surface (the
   default) 6.8 mm mean, worst 51.0 mm, SD 8.1 mm, 97 % converged (female_heavy_large t2 not
   converged; without it 5.4 mm); `--surface-method poisson` on the same trials 4.7 / 15.7 /
-  1.8 mm / 100 %: a regression the quadrics bring (SurfaceFitParams(min_density_ratio=0.6)
-  restored t2: 5.4 / 15.8 / 1.4 mm / 100 %, not adopted: Table II not re-measured with it).
+  1.8 mm / 100 %: a regression the quadrics bring. SurfaceFitParams(min_density_ratio=0.6)
+  restored t2 (5.4 / 15.8 / 1.4 mm / 100 %; Table II unchanged within 0.02 mm) but not
+  `--trial-set 1` (6.2 / 47.1 mm / 97 %, female_heavy_large again; Poisson 4.6 / 13.8 mm /
+  100 %): not adopted.
   Table II (`--surface-only`), quadrics (Poisson), mean over 10: doc sensor bedside RMSE 0.47
   (0.63) mm, e95 0.93 (1.26), farthest 0.63 (0.89) / 1.22 (1.74); `--surface-sensor harsh`
   bedside 0.71 (1.05) / 1.41 (2.09), farthest 0.98 (1.47) / 1.90 (2.92); coverage >= 98.3 %
