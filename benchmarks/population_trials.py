@@ -45,11 +45,11 @@ from pathlib import Path
 
 import numpy as np
 
-from echogui.core.estimate import pose_confidence
+from echogui.core.estimate import ESTIMATE_PREPROCESS, pose_confidence
 from echogui.core.evaluation import tangential_error, trials_report
 from echogui.core.io import to_jsonable
 from echogui.core.phantoms import list_phantoms
-from echogui.core.preprocessing import PreprocessParams, preprocess
+from echogui.core.preprocessing import preprocess
 from echogui.core.probe_pose import probe_pose
 from echogui.core.reconstruction import reconstruct
 from echogui.core.registration import RegistrationParams, register
@@ -116,7 +116,7 @@ def run_population(family: str, n_trials: int, methods: list[str], templates: di
             t_sim = time.perf_counter() - t0
             gt = np.asarray(truth["pmi_B"])
             t0 = time.perf_counter()
-            pre = preprocess(raw, PreprocessParams())
+            pre = preprocess(raw, ESTIMATE_PREPROCESS)
             t_pre = time.perf_counter() - t0
             body = tr.patient_spec.body
             for m in methods:

@@ -25,9 +25,16 @@ from echogui.core.registration import METHODS, RegistrationParams, RegistrationR
 TEMPLATE_CHOICES = ("male", "female", "auto")
 
 
+# The estimate registers on the paper's Poisson surface, not the denoised quadrics surface
+# `echogui preprocess` returns: the quadrics keep the sparse edges Poisson trims, which made
+# e_∥ worse (benchmarks/accuracy.py: 6.8 against 4.7 mm mean on the shipped phantoms, one
+# trial not converged), and the confidence of 'ours' was calibrated on Poisson's points.
+ESTIMATE_PREPROCESS = PreprocessParams(surface_method="poisson")
+
+
 @dataclass(frozen=True)
 class EstimateParams:
-    preprocess: PreprocessParams = field(default_factory=PreprocessParams)
+    preprocess: PreprocessParams = ESTIMATE_PREPROCESS
     registration: RegistrationParams = field(default_factory=RegistrationParams)
     probe: ProbePoseParams = field(default_factory=ProbePoseParams)
     template: str = "auto"

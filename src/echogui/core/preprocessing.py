@@ -12,18 +12,23 @@ Stages, each kept with its output and count so the GUI can show every step:
 4. ``sor``/``ror`` statistical, then radius outlier removal (floating returns, outliers).
 5. ``body``       DBSCAN; the body is the cluster with the largest count x anterior extent
                   (arms on the bed are low and smaller; leftovers of the bed are flat).
-6. ``poisson``    screened Poisson reconstruction (n_threads=1 for bit-identical output),
-                  trimmed twice: vertices below a density quantile, then vertices farther
-                  than ``trim_distance_m`` from any body point (the paper's signed-distance
-                  trimming: Poisson closes the surface where there is no data).
-7. ``surface``    the cleaned cloud: body points within ``surface_max_distance_m`` of the
-                  trimmed mesh, *projected onto it*. Projection keeps the LiDAR's sampling
-                  (one output point per measured point, nothing invented beyond the data)
-                  while replacing range noise (σ ≈ 2–3 mm for the C1) by the Poisson
-                  surface's smoothing; points far from the mesh are residual outliers.
+6. ``surface``    the denoised chest surface (core.surface_fit): robust local quadrics
+                  fitted to the body points, every point moved onto them along the
+                  surface normal, its normal from the fit; returns off the surface (the veil
+                  of mixed pixels behind the body's outline, residual outliers) dropped. One
+                  output point per kept measured point: the LiDAR's sampling and coverage
+                  stay, nothing is invented beyond the data, and the range noise (sigma
+                  2-4 mm for the C1 at these stand-offs) is replaced by the fit's (< 1 mm).
+
+With ``surface_method="poisson"`` (the paper's II-C) stage 6 is instead ``poisson``:
+screened Poisson reconstruction (n_threads=1 for bit-identical output), trimmed twice
+(vertices below a density quantile, then vertices farther than ``trim_distance_m`` from any
+body point), then ``surface``: the body points within ``surface_max_distance_m`` of the mesh,
+projected onto it, with its facets' normals.
 
 Everything is deterministic: no stage draws random numbers, Poisson runs on one thread and
 open3d's other stages used here are per-point (normals, outlier removal) or order-independent.
+Times (wall and process CPU) are kept per stage (`Stage.elapsed_s`, `Stage.cpu_s`).
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ from scipy.spatial import cKDTree
 
 from echogui.core.errors import InputError
 from echogui.core.geometry import parse_axis
+from echogui.core.surface_fit import SurfaceFitParams, fit_surface
 
 
 @dataclass(frozen=True)
@@ -69,16 +75,36 @@ class PreprocessParams:
     dbscan_eps_m: float = 0.015
     dbscan_min_points: int = 10
     min_body_points: int = 300
-    # Poisson
+    # The surface: "quadrics" (core.surface_fit: robust local quadrics, every body point moved
+    # onto them) or "poisson" (the paper's screened Poisson mesh, points projected onto it).
+    # On Table II (benchmarks/accuracy.py; chest region, unaligned, 1.5x the C1's noise at
+    # the farthest stand-off) quadrics: RMSE 0.9-1.0 mm, e95 1.9-2.0 mm, normal at the PMI
+    # 3 deg median, 0.15 s CPU; Poisson: 1.4-1.5 mm, 2.7-3.1 mm, 15 deg (its facets), 0.45 s.
+    surface_method: str = "quadrics"
+    surface_fit: SurfaceFitParams = SurfaceFitParams()
+    # Poisson (surface_method "poisson")
     normal_radius_m: float = 0.02
     normal_max_nn: int = 30
-    poisson_depth: int = 6                 # ~7 mm cells: 8 cost ~0.2 s more CPU and left more range noise (RMSE 1.5 vs 1.3 mm)
+    # The Poisson surface is the denoiser: its finest cells set how far it averages. Depth 6
+    # gives ~10 mm cells on a chest's 0.6 m bounding cube. `poisson_cell_m` sets the cell
+    # size instead (depth from the cloud's extent, rounded, clamped to 4..8): 0.02 (depth 5)
+    # measured a better surface and 0.2 s less CPU (chest RMSE 0.60-0.79 mm against
+    # 0.64-0.96 at the C1 noise of rplidar-c1.md, 0.68-0.98 against 0.96-1.52 at 1.5x it)
+    # but a worse estimate: the registration, tuned on this surface, went from 4.2 to 11.6 mm
+    # mean e_par on 9 trials of trial set 0 (issue 11's note). Not the default for that.
+    poisson_depth: int = 6                 # 8 cost ~0.2 s more CPU and left more range noise (RMSE 1.5 vs 1.3 mm)
+    poisson_cell_m: float | None = None
     poisson_scale: float = 1.1
     poisson_samples_per_node: float = 4.0  # > default 1.5: smoother and ~2x faster on C1 noise
     density_quantile: float = 0.05
     trim_distance_m: float = 0.010
     surface_max_distance_m: float = 0.008
     project_to_surface: bool = True
+    # Normals of the output: the triangle's each point lands on (marching-cubes facets: 10 deg
+    # median from the true normal at the PMI), or with `interpolate_normals` the mesh's vertex
+    # normals interpolated there (5 deg). The registration was tuned on the triangle normals:
+    # interpolated ones took its mean e_par on 9 trials from 4.2 to 5.4 mm (issue 11's note).
+    interpolate_normals: bool = False
 
 
 @dataclass
@@ -99,6 +125,10 @@ class PreprocessResult:
     mesh_vertices: np.ndarray | None = None
     mesh_triangles: np.ndarray | None = None
     bed_plane: np.ndarray | None = None  # (a,b,c,d), n·x + d = 0, n toward anterior
+    # "quadrics": the fit's nodes (K,3) and each output point's signed distance before it
+    # was moved onto the surface (its range noise, as the fit saw it)
+    surface_nodes: np.ndarray | None = None
+    surface_residual_m: np.ndarray | None = None
 
     def stage(self, name: str) -> Stage:
         for s in self.stages:
@@ -304,11 +334,36 @@ def preprocess(points: np.ndarray, params: PreprocessParams = PreprocessParams()
     record("body", p, t0, n_clusters=int(labels.max() + 1))
 
     t0 = time.perf_counter()
+    if params.surface_method == "poisson":
+        out, nrm, mesh = _poisson_surface(p, anterior, params, record, source)
+        return PreprocessResult(stages=stages, points=out, normals=nrm, mesh_vertices=np.asarray(mesh.vertices),
+                                mesh_triangles=np.asarray(mesh.triangles), bed_plane=plane)
+    if params.surface_method != "quadrics":
+        raise ValueError(f"unknown surface method {params.surface_method!r} (quadrics, poisson)")
+    fit = fit_surface(p, anterior, params.surface_fit)
+    if len(fit.points) < params.min_body_points:
+        raise InputError(f"only {len(fit.points)} body points lie on a fitted surface: no body in the cloud", source)
+    res = np.abs(fit.residual_m[fit.keep])
+    record("surface", fit.points, t0, nodes=int(len(fit.nodes)), dropped=int((~fit.keep).sum()),
+           median_distance_m=float(np.median(res)), median_sigma_m=float(np.median(fit.sigma_m[fit.keep])))
+    return PreprocessResult(stages=stages, points=fit.points, normals=fit.normals, bed_plane=plane,
+                            surface_nodes=fit.nodes, surface_residual_m=fit.residual_m[fit.keep])
+
+
+def _poisson_surface(p, anterior, params, record, source):
+    """The paper's surface: screened Poisson, trimmed, the body points projected onto it."""
+    import open3d as o3d
+
+    t0 = time.perf_counter()
     body = _pcd(p)
     body.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(params.normal_radius_m, params.normal_max_nn))
     body.orient_normals_to_align_with_direction(anterior)
+    depth = params.poisson_depth
+    if params.poisson_cell_m:
+        extent = float(np.max(p.max(axis=0) - p.min(axis=0))) * params.poisson_scale
+        depth = int(np.clip(np.round(np.log2(extent / params.poisson_cell_m)), 4, 8))
     mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
-        body, depth=params.poisson_depth, scale=params.poisson_scale,
+        body, depth=depth, scale=params.poisson_scale,
         samples_per_node=params.poisson_samples_per_node, n_threads=1)
     dens = np.asarray(dens)
     mesh.remove_vertices_by_mask(dens < np.quantile(dens, params.density_quantile))
@@ -317,7 +372,7 @@ def preprocess(points: np.ndarray, params: PreprocessParams = PreprocessParams()
     mesh.remove_unreferenced_vertices()
     if len(mesh.triangles) == 0:
         raise InputError("surface reconstruction produced no surface: too few body points", source)
-    record("poisson", np.asarray(mesh.vertices), t0, triangles=int(len(mesh.triangles)))
+    record("poisson", np.asarray(mesh.vertices), t0, triangles=int(len(mesh.triangles)), depth=depth)
 
     t0 = time.perf_counter()
     scene = o3d.t.geometry.RaycastingScene()
@@ -325,6 +380,13 @@ def preprocess(points: np.ndarray, params: PreprocessParams = PreprocessParams()
     q = scene.compute_closest_points(o3d.core.Tensor(p.astype(np.float32)))
     cp = q["points"].numpy().astype(float)
     tri_n = q["primitive_normals"].numpy().astype(float)
+    if params.interpolate_normals:
+        mesh.compute_vertex_normals()
+        vn = np.asarray(mesh.vertex_normals)
+        tri = np.asarray(mesh.triangles)[q["primitive_ids"].numpy().astype(np.int64)]
+        uv = q["primitive_uvs"].numpy().astype(float)
+        w = np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1)
+        tri_n = np.einsum("nk,nkd->nd", w, vn[tri])
     dist = np.linalg.norm(cp - p, axis=1)
     near = dist <= params.surface_max_distance_m
     out = cp[near] if params.project_to_surface else p[near]
@@ -332,5 +394,4 @@ def preprocess(points: np.ndarray, params: PreprocessParams = PreprocessParams()
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
     nrm[nrm @ anterior < 0] *= -1
     record("surface", out, t0, median_distance_m=float(np.median(dist)), dropped=int((~near).sum()))
-    return PreprocessResult(stages=stages, points=out, normals=nrm, mesh_vertices=np.asarray(mesh.vertices),
-                            mesh_triangles=np.asarray(mesh.triangles), bed_plane=plane)
+    return out, nrm, mesh
