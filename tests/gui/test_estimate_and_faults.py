@@ -24,10 +24,10 @@ def test_reprocess_offline_with_changed_parameters(window, qtbot, tmp_path):
     assert c.pose["template"] == "female"
     assert len(page._stage_rows) >= 3  # progress per stage was shown
     assert "fitness" in page.results.text() and "Timings" in page.results.text()
-    # the estimate registers on the Poisson surface (core.estimate.ESTIMATE_PREPROCESS): its layer,
-    # and no claim of the denoised quadrics surface it did not use
-    assert "Denoised surface:" not in page.results.text()
-    assert page.toggles["preprocessed"].text() == "preprocessed surface"
+    # the denoised surface (the estimate's: the returns projected onto the trimmed Poisson
+    # surface, core.estimate.ESTIMATE_PREPROCESS): what it did, and its layer in the 3D view
+    assert "Denoised surface:" in page.results.text() and "off the surface dropped" in page.results.text()
+    assert page.toggles["preprocessed"].text() == "denoised surface"
     saved = json.loads((s.path / "session.json").read_text())["files"]["pose"]
     assert saved["params"]["template"] == "female"
     # simulated profile: the world's patient is a shipped body, so it is left out of the atlases

@@ -27,7 +27,7 @@ from echogui.workflow.manual import is_manual
 from echogui.workflow.report import method_text, number, surface_text, uncertainty_text
 
 AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
-LAYERS = (("raw", "raw cloud"), ("preprocessed", "preprocessed surface"), ("aligned_template", "aligned template"),
+LAYERS = (("raw", "raw cloud"), ("preprocessed", "denoised surface"), ("aligned_template", "aligned template"),
           ("shape_model", "fitted shape model"), ("probe", "p_S, normal and probe frame"))
 
 
