@@ -34,9 +34,9 @@ LAYERS = (("raw", "raw cloud"), ("preprocessed", "denoised surface"), ("aligned_
 class EstimatePage(Page):
     step = "estimate"
     title = "Estimate"
-    help_text = ("Preprocess the raw cloud (voxel, bed, outlier removal, clustering, then the chest surface "
-                 "fitted by robust local quadrics, every return moved onto it), register the "
-                 "annotated chest atlases, fit the chest shape model, and take p_S with its normal. Runs in "
+    help_text = ("Preprocess the raw cloud (voxel, bed, outlier removal, clustering, then the returns moved "
+                 "onto the chest's Poisson surface), fit the chest shape model to the trunk, take p_S with "
+                 "its normal and the predicted error of p_S (converged only when it is small). Runs in "
                  "the background; each stage can be shown in the 3D view.")
 
     def __init__(self, controller, viewport=None, parent=None):
@@ -171,10 +171,12 @@ class EstimatePage(Page):
         self.stage_label.setText("Done.")
         self.controller.set_estimate(result, params=self.params_dict())
         if not bool(result.pose.get("converged", True)):
+            # the method's own reason (for 'ours' the predicted error and what it rests on)
+            why = result.pose.get("reason") or (f"best fitness {number(result.pose.get('fitness'), 3)} (scale "
+                                                f"{number(result.pose.get('scale'), 2)})")
             self.controller.error.emit("Estimate did not converge",
-                                       f"best fitness {number(result.pose.get('fitness'), 3)} (scale "
-                                       f"{number(result.pose.get('scale'), 2)}): check the pose before moving, "
-                                       "or reprocess with other parameters")
+                                       f"{why}: pick the target on the scan by hand, or reprocess with other "
+                                       "parameters")
         # Show the stages, not the raw cloud they came from (raw stays one click away).
         self.toggles["raw"].setChecked(False)
         if self.viewport is not None and self.controller.raw_points is not None:
