@@ -14,10 +14,10 @@ within 15 % of what the noise model predicts at the geometry used, and solve tim
 `--app-plan`: the app's geometry instead (the work cell's board, the simulated holder's
 mount with a random extra 0-3 mm / 0-1 deg per capture, the pose sets the app plans for it):
 `fixed`, the 20-pose D-optimal set at 10 revolutions (the protocol before issue 14);
-`fast`, the fast plan (core.planning.calibration_plan) recorded pose by pose until the
+`fast`, the fast plan (core.calibration_planning.calibration_plan) recorded pose by pose until the
 schedule stops it (core.calibration_schedule: the solved sigma under 0.45 mm / 0.07 deg on
 every axis), at 15 revolutions scaled by the measured noise. Prints the errors, the poses
-and revolutions used and the planned robot time (core.planning.TransferModel).
+and revolutions used and the planned robot time (core.calibration_planning.TransferModel).
 """
 
 from __future__ import annotations
@@ -132,13 +132,13 @@ def app_plan(args) -> None:
 
     Experiment log (2026-12-24, 20 captures, seeds 0-19): see the issue-14 note figures
     printed below this function's summary line; both plans solve with the same solver."""
-    from echogui.core import planning
+    from echogui.core import calibration_planning, planning
     from echogui.core.calibration_schedule import CalibrationSchedule
     from echogui.devices.sim.mount import TRUE_T_C_L
 
     board_T_B = planning.DEFAULT_LAYOUT.board_T_B
     board = synth.Board(T_B_board=np.asarray(board_T_B, float), floor_z_m=-0.75)
-    tm = planning.TransferModel()
+    tm = calibration_planning.TransferModel()
     rows = []
     for i in range(args.captures):
         rng = np.random.default_rng([args.seed, i, 14])
@@ -146,13 +146,14 @@ def app_plan(args) -> None:
         T_true[:3, :3] = T_true[:3, :3] @ Rotation.from_rotvec(np.radians(rng.uniform(-1, 1, 3))).as_matrix()
         T_true[:3, 3] += rng.uniform(-0.003, 0.003, 3)
         if args.app_plan == "fixed":
-            poses = planning.calibration_poses(board_T_B, n=20, seed=0)
+            poses = calibration_planning.calibration_poses(board_T_B, n=20, seed=0)
             revs = [10] * 20
             cap = synth.simulate_capture(T_true, board, seed=int(rng.integers(2**31)), revolutions=10,
                                          lidar_poses_B=poses @ T_true)
             res = calibrate(cap, CalibrationParams())
         else:
-            plan = planning.calibration_plan(board_T_B, planning.calibration_poses(board_T_B, n=20, seed=0)[0])
+            T_start = calibration_planning.calibration_poses(board_T_B, n=20, seed=0)[0]
+            plan = calibration_planning.calibration_plan(board_T_B, T_start)
             sched = CalibrationSchedule(plan, np.asarray(board_T_B, float))
             parts, revs, res = [], [], None
             for k, T in enumerate(plan.poses):

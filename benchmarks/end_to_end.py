@@ -5,7 +5,7 @@ ground truth.
     .venv/bin/python benchmarks/end_to_end.py [--phantom male_thin] [--seed 1] [--plan fast|fixed]
         [--move-speed 0.25] [--sweep-speed 0.05] [--poses 20] [--session-dir DIR]
 
-`--plan fast` (the default, the app's): core.planning.calibration_plan with the schedule that
+`--plan fast` (the default, the app's): core.calibration_planning.calibration_plan with the schedule that
 stops when the solved sigma meets its target (core.calibration_schedule); `--plan fixed`: the
 `--poses` D-optimal set at `--revolutions` each (the protocol before issue 14).
 
@@ -28,7 +28,7 @@ import time
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from echogui.core import planning
+from echogui.core import calibration_planning, planning
 from echogui.core.calibration import CalibrationParams, calibrate
 from echogui.core.calibration_schedule import CalibrationSchedule
 from echogui.core.reconstruction import ReconstructionParams, reconstruct
@@ -106,11 +106,11 @@ def main() -> None:
         schedule = None
         if args.plan == "fast":
             st = robot.state()
-            plan = planning.calibration_plan(world.board_T_B, st.T_B_C, q_start=st.q)
+            plan = calibration_planning.calibration_plan(world.board_T_B, st.T_B_C, q_start=st.q)
             poses = plan.poses
             schedule = CalibrationSchedule(plan, np.asarray(world.board_T_B, float))
         else:
-            poses = planning.calibration_poses(world.board_T_B, n=args.poses, seed=0)
+            poses = calibration_planning.calibration_poses(world.board_T_B, n=args.poses, seed=0)
         capture = calibrate_capture(robot, lidar, envelope, poses, session, None, None, params, schedule=schedule)
         times["calibration capture"] = time.perf_counter() - t
         t = time.perf_counter()

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from echogui.core import planning
+from echogui.core import calibration_planning, planning
 from echogui.core.geometry import make_T
 from echogui.core.session import Session
 from echogui.devices import acquisition as acq
@@ -69,7 +69,7 @@ class Cell:
         self.world = start_world(DeviceProfile(robot_host=host, phantom="standin", seed=1), timeout_s=60.0)
         self.envelope = SafetyEnvelope(SafetyConfig(**LAYOUT.safety_hints()))
         self.robot = self.lidar = None
-        self.poses = planning.calibration_poses(LAYOUT.board_T_B, n=8, seed=0)  # 6 is too few to plan
+        self.poses = calibration_planning.calibration_poses(LAYOUT.board_T_B, n=8, seed=0)  # 6 is too few to plan
         self.sweeps = planning.sweep_paths(planning.chest_region(LAYOUT), planning.NOMINAL_T_C_L, length_m=0.06)
         self.cal = dataclasses.replace(PARAMS, calibration=None)
         self.reset()

@@ -1,4 +1,4 @@
-"""The fast calibration's planning and schedule (core.planning.calibration_plan,
+"""The fast calibration's planning and schedule (core.calibration_planning.calibration_plan,
 core.calibration_schedule) and the quick check's arithmetic (core.calibration_check), on
 synthetic captures with a known mount; the check on the live world is in
 tests/workflow/test_calibration_check.py."""
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from echogui.core import planning
+from echogui.core import calibration_planning, planning
 from echogui.core.calibration import CalibrationParams, calibrate, check_pose_diversity, synth
 from echogui.core.calibration_check import CheckParams, check_calibration, check_poses, reveal_responses
 from echogui.core.calibration_schedule import CalibrationSchedule, ScheduleParams
@@ -24,7 +24,7 @@ def plan():
     from echogui.core import kinematics as kin
 
     T_start = kin.fk(START_Q, planning.NOMINAL_T_F_C)
-    return planning.calibration_plan(BOARD, T_start, q_start=START_Q)
+    return calibration_planning.calibration_plan(BOARD, T_start, q_start=START_Q)
 
 
 def _capture(poses_B_C, T_C_L, revolutions, seed):
@@ -34,7 +34,7 @@ def _capture(poses_B_C, T_C_L, revolutions, seed):
 
 
 def test_the_plan_reaches_the_targets_in_fewer_poses_and_seconds_than_the_20_pose_set(plan):
-    k = plan.poses_needed(planning.TARGET_SIGMA_TRANSLATION_M, planning.TARGET_SIGMA_ROTATION_DEG)
+    k = plan.poses_needed(calibration_planning.TARGET_SIGMA_TRANSLATION_M, calibration_planning.TARGET_SIGMA_ROTATION_DEG)
     assert k is not None and 6 < k < 14
     assert check_pose_diversity(plan.poses[:k]).ok
     # the predicted sigma only falls as poses are added
@@ -42,11 +42,11 @@ def test_the_plan_reaches_the_targets_in_fewer_poses_and_seconds_than_the_20_pos
              for p in plan.predicted if p is not None]
     assert all(b <= a + 1e-9 for a, b in zip(worst, worst[1:]))
     # the 20-pose, 10-revolution set it replaces, at the same transfer model
-    old = planning.calibration_poses(BOARD, n=20, seed=0)
-    H = sum(planning.pose_information(T, BOARD, n_samples=1200) for T in old)
-    before = planning.sigma_from_information(H)
-    assert np.max(before["sigma_translation_m"]) > planning.TARGET_SIGMA_TRANSLATION_M
-    tm = planning.TransferModel()
+    old = calibration_planning.calibration_poses(BOARD, n=20, seed=0)
+    H = sum(calibration_planning.pose_information(T, BOARD, n_samples=1200) for T in old)
+    before = calibration_planning.sigma_from_information(H)
+    assert np.max(before["sigma_translation_m"]) > calibration_planning.TARGET_SIGMA_TRANSLATION_M
+    tm = calibration_planning.TransferModel()
     old_s = sum(tm.hop_s(a, b[None])[0] + tm.overhead_s + 1.0 for a, b in zip(old[:-1], old[1:]))
     assert plan.seconds[:k].sum() < 0.8 * old_s  # (the joints counted for the new plan only)
 
@@ -68,8 +68,8 @@ def test_the_schedule_stops_when_the_solved_sigma_meets_the_target_and_scales_re
             break
     assert stopped is not None and stopped < len(plan.poses)
     result = sched.last_solution
-    assert np.all(result.sigma_translation_m <= planning.TARGET_SIGMA_TRANSLATION_M)
-    assert np.all(result.sigma_rotation_deg <= planning.TARGET_SIGMA_ROTATION_DEG)
+    assert np.all(result.sigma_translation_m <= calibration_planning.TARGET_SIGMA_TRANSLATION_M)
+    assert np.all(result.sigma_rotation_deg <= calibration_planning.TARGET_SIGMA_ROTATION_DEG)
     assert np.linalg.norm(result.T_C_L[:3, 3] - T_true[:3, 3]) < 3 * np.linalg.norm(result.sigma_translation_m)
     # the synthetic noise is the nominal one: about the plan's revolutions
     assert abs(sched.revolutions(stopped) - plan.revolutions) <= 0.5 * plan.revolutions
@@ -96,7 +96,7 @@ def _moved(T, shift_mm=(0, 0, 0), rot_deg=(0, 0, 0)):
 @pytest.fixture(scope="module")
 def stored():
     T_true = TRUE_T_C_L.copy()
-    poses = planning.calibration_poses(BOARD, n=20, seed=0, T_C_L=T_true)
+    poses = calibration_planning.calibration_poses(BOARD, n=20, seed=0, T_C_L=T_true)
     return calibrate(_capture(poses, T_true, 10, seed=5), CalibrationParams()), T_true
 
 

@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 import pytest
-from echogui.core import planning
+from echogui.core import calibration_planning, planning
 from echogui.core.errors import DegenerateCalibrationError
 from echogui.core.reconstruction import ReconstructionParams, reconstruct
 from echogui.core.session import Session
@@ -41,9 +41,9 @@ def test_each_sweep_starts_at_the_end_the_robot_reaches_sooner(gate):
     where the feet end takes a detour across the base (8.1 s); the second sweep then starts
     where the first ended. Either way it is the planned line."""
     params = acq.AcquisitionParams()
-    poses = planning.calibration_poses(LAYOUT.board_T_B, n=20, seed=0)
+    poses = calibration_planning.calibration_poses(LAYOUT.board_T_B, n=20, seed=0)
     tour = motion.plan_calibration_tour(gate, kin.DEFAULT_START_TCP, kin.default_start_q(T_FT),
-                                     poses[planning.calibration_tour(poses, kin.DEFAULT_START_TCP)], params)
+                                     poses[calibration_planning.calibration_tour(poses, kin.DEFAULT_START_TCP)], params)
     last = tour[-1][-1]
     st = type("State", (), {"T_B_C": np.asarray(last.T_to), "q": np.asarray(last.q_to)})()
     p1, p2 = planning.sweep_paths(planning.chest_region(LAYOUT), planning.NOMINAL_T_C_L)
@@ -67,7 +67,7 @@ def test_each_sweep_starts_at_the_end_the_robot_reaches_sooner(gate):
 
 
 def test_a_degenerate_calibration_plan_is_refused_before_the_robot_moves(robot, lidar, envelope, session, fast):
-    poses = planning.calibration_poses(LAYOUT.board_T_B, n=20, seed=0).copy()
+    poses = calibration_planning.calibration_poses(LAYOUT.board_T_B, n=20, seed=0).copy()
     poses[:, :3, :3] = poses[0, :3, :3]  # translations only: every scan plane parallel
     before = robot.state().T_B_C
     t0 = time.monotonic()
@@ -81,7 +81,7 @@ def test_a_degenerate_calibration_plan_is_refused_before_the_robot_moves(robot, 
 
 
 def test_a_plan_with_a_pose_outside_the_envelope_is_refused_before_moving(robot, lidar, envelope, session, fast):
-    poses = planning.calibration_poses(LAYOUT.board_T_B, n=20, seed=0).copy()
+    poses = calibration_planning.calibration_poses(LAYOUT.board_T_B, n=20, seed=0).copy()
     poses[3, 2, 3] = LAYOUT.T_B_bed[2, 3] - 0.05  # below the mattress top
     before = robot.state().T_B_C
     with pytest.raises(acq.PlanRefused, match="pose 4: .*within 30 mm of the bed"):
@@ -100,7 +100,7 @@ def test_calibration_is_saved_after_every_pose_and_stop_keeps_what_was_captured(
                                                                                  fast):
     import dataclasses
 
-    poses = planning.calibration_poses(LAYOUT.board_T_B, n=20, seed=0)
+    poses = calibration_planning.calibration_poses(LAYOUT.board_T_B, n=20, seed=0)
     stop, stages, on_disk = threading.Event(), [], []
 
     def progress(stage, fraction):

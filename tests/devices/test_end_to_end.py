@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from echogui.core import planning
+from echogui.core import calibration_planning, planning
 from echogui.core.calibration import CalibrationParams, calibrate
 from echogui.core.reconstruction import ReconstructionParams, reconstruct
 from echogui.core.session import Session
@@ -52,7 +52,7 @@ def body_distances(points, phantom, patient_T_B):
 def test_calibrate_sweep_reconstruct_through_the_protocols(world, robot, lidar, envelope, session, fast):
     assert world.info["phantom"] == "male_thin"
     # -- calibration: 20 poses planned around the board where the world's ready line puts it
-    poses = planning.calibration_poses(world.board_T_B, n=20, seed=0)
+    poses = calibration_planning.calibration_poses(world.board_T_B, n=20, seed=0)
     progress = []
     # 20 revolutions a pose, as benchmarks/end_to_end.py: the 1 mm bound is the system's, at the
     # recording length meant for it. The bedside default (10) has a 1-sigma of ~0.5 mm along the

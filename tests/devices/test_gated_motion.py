@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 import pytest
-from echogui.core import planning
+from echogui.core import calibration_planning, planning
 from echogui.core.geometry import make_T
 from echogui.devices import acquisition as acq
 from echogui.devices import motion
@@ -32,7 +32,7 @@ def gate(cell_config):
 
 
 def test_a_transfer_the_gate_refuses_is_retried_slower_then_via_waypoints(gate, fast):
-    poses = planning.calibration_poses(LAYOUT.board_T_B, n=20, seed=0)
+    poses = calibration_planning.calibration_poses(LAYOUT.board_T_B, n=20, seed=0)
     slow = deep = None
     for k in range(len(poses) - 1):
         a, b = poses[k], poses[k + 1]
@@ -65,7 +65,7 @@ def test_a_transfer_the_gate_refuses_is_retried_slower_then_via_waypoints(gate, 
 
 
 def test_a_target_outside_the_envelope_is_refused_with_the_gates_reasons(gate, fast):
-    a = planning.calibration_poses(LAYOUT.board_T_B, n=20, seed=0)[0]
+    a = calibration_planning.calibration_poses(LAYOUT.board_T_B, n=20, seed=0)[0]
     into_chest = make_T(kin.tool_down_rotation(), planning.chest_region(LAYOUT).center_B - [0, 0, 0.05])
     with pytest.raises(acq.PlanRefused, match="body region") as e:
         motion.plan_transfer(gate, a, None, into_chest, fast)
@@ -77,7 +77,7 @@ def test_joint_moves_never_carry_the_tip_faster_than_the_gates_tcp_limit(gate):
     under the gate's TCP speed limit along the swing (here: from the board across the base to
     the first sweep, where 1 rad/s on the base would carry the tip at ~0.5 m/s)."""
     params = acq.AcquisitionParams()
-    pose = planning.calibration_poses(LAYOUT.board_T_B, n=20, seed=0)[0]
+    pose = calibration_planning.calibration_poses(LAYOUT.board_T_B, n=20, seed=0)[0]
     sweep = planning.sweep_paths(planning.chest_region(LAYOUT), planning.NOMINAL_T_C_L)[0]
     ms = motion.plan_transfer(gate, pose, None, sweep.T_start, params)
     chained(gate, ms, pose, sweep.T_start)

@@ -19,10 +19,10 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from echogui.core import planning
+from echogui.core import calibration_planning, planning
 from echogui.core.calibration import CalibrationParams, CalibrationResult
 from echogui.core.calibration.lines import fit_all_lines
-from echogui.core.geometry import make_T
+from echogui.core.geometry import SECTOR_DEG, make_T
 
 
 @dataclass(frozen=True)
@@ -64,22 +64,22 @@ def reveal_responses(T_B_C, board_T_B, T_C_L, params: CheckParams = CheckParams(
     """(6,) RMS lift of the pose's line off the plane for each single move of the mount (a
     rotation of `reveal_rotation_deg` about each {C} axis, a shift of `reveal_translation_m`
     along each)."""
-    J = planning._plane_jacobian(np.asarray(T_B_C, float), T_C_L, board_T_B, (0.6, 0.9), planning.SECTOR_DEG, 60)
+    J = calibration_planning._plane_jacobian(np.asarray(T_B_C, float), T_C_L, board_T_B, (0.6, 0.9), SECTOR_DEG, 60)
     moves = np.r_[[np.radians(params.reveal_rotation_deg)] * 3, [params.reveal_translation_m] * 3]
     return np.sqrt(np.mean((J[:, :6] * moves) ** 2, axis=0))
 
 
 def check_poses(board_T_B: np.ndarray, T_C_L: np.ndarray, T_start: np.ndarray | None = None,
                 params: CheckParams = CheckParams(), seed: int = 1,
-                transfer: planning.TransferModel = planning.TransferModel()) -> np.ndarray:
+                transfer: calibration_planning.TransferModel = calibration_planning.TransferModel()) -> np.ndarray:
     """`params.n_poses` poses over the board (the fast plan's candidates for this T_C_L) in
     visit order, greedily raising the worst-revealed move's best lift (`reveal_responses`,
     the largest over the poses chosen) per square root of the seconds each costs."""
     board_T_B = np.asarray(board_T_B, float)
     T_C_L = np.asarray(T_C_L, float)
-    cands = np.array(planning._calibration_candidates(
-        board_T_B, None, seed, T_C_L, (0.6, 0.9), planning.SECTOR_DEG, planning.NOMINAL_T_F_C,
-        planning.FAST_PLAN_PARAMS))
+    cands = np.array(calibration_planning._calibration_candidates(
+        board_T_B, None, seed, T_C_L, (0.6, 0.9), SECTOR_DEG, planning.NOMINAL_T_F_C,
+        calibration_planning.FAST_PLAN_PARAMS))
     n = params.n_poses
     if len(cands) < n:
         raise ValueError(f"only {len(cands)} poses over the board for the check (need {n})")

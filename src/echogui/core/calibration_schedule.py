@@ -1,10 +1,10 @@
 """How long to record at each calibration pose and when to stop: the adaptive part of the
-fast calibration (`core.planning.calibration_plan` chooses the poses).
+fast calibration (`core.calibration_planning.calibration_plan` chooses the poses).
 
 After each pose the capture shows this schedule what it recorded. The board line of that pose
 (core.calibration.lines, the solver's own line fit) gives the noise actually measured (its
 RMS) and the returns on the board; from the poses so far, weighted by those, the predicted
-1-sigma of T_C_L (`core.planning.sigma_from_information`). Once that comes near the targets,
+1-sigma of T_C_L (`core.calibration_planning.sigma_from_information`). Once that comes near the targets,
 the calibration itself is solved on the capture so far, and the capture stops as soon as its
 reported sigma (the one CALIBRATION.json will hold) meets the target on every axis. It also
 records more revolutions a pose when the line is noisier or sparser than the plan assumed
@@ -17,15 +17,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from echogui.core import planning
+from echogui.core import calibration_planning, planning
 from echogui.core.calibration import CalibrationParams, calibrate, check_pose_diversity
 from echogui.core.calibration.lines import fit_pose_line
 
 
 @dataclass(frozen=True)
 class ScheduleParams:
-    target_sigma_translation_m: float = planning.TARGET_SIGMA_TRANSLATION_M
-    target_sigma_rotation_deg: float = planning.TARGET_SIGMA_ROTATION_DEG
+    target_sigma_translation_m: float = calibration_planning.TARGET_SIGMA_TRANSLATION_M
+    target_sigma_rotation_deg: float = calibration_planning.TARGET_SIGMA_ROTATION_DEG
     min_poses: int = 7  # one more than the solver's minimum: a pose may turn out an outlier
     min_revolutions: int = 5
     max_revolutions: int = 30
@@ -37,7 +37,7 @@ class ScheduleParams:
 
 @dataclass
 class CalibrationSchedule:
-    plan: planning.CalibrationPlan
+    plan: calibration_planning.CalibrationPlan
     board_T_B: np.ndarray
     params: ScheduleParams = field(default_factory=ScheduleParams)
     calibration: CalibrationParams = field(default_factory=CalibrationParams)
@@ -72,9 +72,9 @@ class CalibrationSchedule:
         """The predicted 1-sigma of T_C_L from the poses so far at their measured noise."""
         if not self.poses:
             return None
-        H = sum(planning.pose_information(T, self.board_T_B, self.T_C_L, n_samples=n, range_sigma_m=s)
+        H = sum(calibration_planning.pose_information(T, self.board_T_B, self.T_C_L, n_samples=n, range_sigma_m=s)
                 for T, n, s in zip(self.poses, self.samples, self.noise_m))
-        return planning.sigma_from_information(H)
+        return calibration_planning.sigma_from_information(H)
 
     def enough(self, capture: dict | None = None) -> bool:
         """Whether the capture so far meets the targets: the prediction near them, the pose set
@@ -84,18 +84,18 @@ class CalibrationSchedule:
             return False
         pred = self.predicted()
         f = p.solve_within
-        if pred is None or not planning.meets_targets(pred, f * p.target_sigma_translation_m,
+        if pred is None or not calibration_planning.meets_targets(pred, f * p.target_sigma_translation_m,
                                                       f * p.target_sigma_rotation_deg):
             return False
         if not check_pose_diversity(np.asarray(self.poses), self.calibration).ok:
             return False
         if capture is None:
-            return planning.meets_targets(pred, p.target_sigma_translation_m, p.target_sigma_rotation_deg)
+            return calibration_planning.meets_targets(pred, p.target_sigma_translation_m, p.target_sigma_rotation_deg)
         try:
             result = calibrate(capture, self.calibration)
         except Exception:  # degenerate or no lines yet: record on
             return False
         self.last_solution = result
-        return planning.meets_targets({"sigma_translation_m": result.sigma_translation_m,
+        return calibration_planning.meets_targets({"sigma_translation_m": result.sigma_translation_m,
                                        "sigma_rotation_deg": result.sigma_rotation_deg},
                                       p.target_sigma_translation_m, p.target_sigma_rotation_deg)

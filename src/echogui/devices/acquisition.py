@@ -89,7 +89,7 @@ class AcquisitionParams:
     # reconstruction places every sample by its own time stamp, so the direction is immaterial
     sweep_from_either_end: bool = True
     # LiDAR revolutions recorded per calibration pose (0.1 s each at the C1's 10 Hz). The fast
-    # plan (core.planning.calibration_plan, the default) starts with these and then records as
+    # plan (core.calibration_planning.calibration_plan, the default) starts with these and then records as
     # many as the measured line noise needs (core.calibration_schedule); its poses were chosen
     # for 15 (at 10 it needs ~2 more poses, each ~1.2 s of moving, for the same sigma; at 20 the
     # recording outgrows the moves saved). The fixed 20-pose protocol (calibrate(n_poses=20))

@@ -9,10 +9,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from echogui.core import geometry, planning
+from echogui.core import geometry
 from echogui.core.calibration import (CalibrationParams, CalibrationResult, DiversityReport, calibrate as solve,
                                       check_pose_diversity)
 from echogui.core.calibration_check import CalibrationCheck, CheckParams, check_calibration, check_poses
+from echogui.core.calibration_planning import (CalibrationPlan, TransferModel, calibration_plan, calibration_poses,
+                                               calibration_tour)
 from echogui.core.calibration_schedule import CalibrationSchedule, ScheduleParams
 from echogui.core.session import Session
 from echogui.devices.acquisition import AcquisitionParams
@@ -44,21 +46,20 @@ def plan_poses(board_T_B: np.ndarray, T_B_C_now: np.ndarray | None, n_poses: int
     """The D-optimal pose set over the board, in tour order from where the robot is (order only:
     the set is unchanged; the acquisition then plans the tour whole, choosing the arm's
     configuration so that no wrist re-winds)."""
-    poses = np.asarray(planning.calibration_poses(board_T_B, n=n_poses, seed=0))
-    return poses[planning.calibration_tour(poses, T_B_C_now)]
+    poses = np.asarray(calibration_poses(board_T_B, n=n_poses, seed=0))
+    return poses[calibration_tour(poses, T_B_C_now)]
 
 
 def fast_plan(board_T_B: np.ndarray, T_B_C_now: np.ndarray | None, schedule: ScheduleParams = ScheduleParams(),
-              q_now: np.ndarray | None = None, params: AcquisitionParams = AcquisitionParams()) -> planning.CalibrationPlan:
-    """The fast calibration's pose sequence (core.planning.calibration_plan) for the schedule's
+              q_now: np.ndarray | None = None, params: AcquisitionParams = AcquisitionParams()) -> CalibrationPlan:
+    """The fast calibration's pose sequence (core.calibration_planning.calibration_plan) for the schedule's
     targets, from where the robot stands (its pose and joints), at the transfer speeds, with
     `params.revolutions_per_pose` a pose until the first line is measured."""
-    transfer = planning.TransferModel(speed_m_s=params.move_speed_m_s, acc_m_s2=params.move_acc_m_s2,
-                                      joint_speed_rad_s=params.joint_speed_rad_s,
-                                      joint_acc_rad_s2=params.joint_acc_rad_s2)
-    return planning.calibration_plan(board_T_B, T_B_C_now, target_sigma_translation_m=schedule.target_sigma_translation_m,
-                                     target_sigma_rotation_deg=schedule.target_sigma_rotation_deg, q_start=q_now,
-                                     transfer=transfer, revolutions=int(params.revolutions_per_pose))
+    transfer = TransferModel(speed_m_s=params.move_speed_m_s, acc_m_s2=params.move_acc_m_s2,
+                             joint_speed_rad_s=params.joint_speed_rad_s, joint_acc_rad_s2=params.joint_acc_rad_s2)
+    return calibration_plan(board_T_B, T_B_C_now, target_sigma_translation_m=schedule.target_sigma_translation_m,
+                            target_sigma_rotation_deg=schedule.target_sigma_rotation_deg, q_start=q_now,
+                            transfer=transfer, revolutions=int(params.revolutions_per_pose))
 
 
 def _start_pose(devices: DeviceSet, surface_points, params, retreat, T_B_C_now, progress, stop) -> np.ndarray:
@@ -119,7 +120,7 @@ def check_stored(devices: DeviceSet, session: Session | None, stored: Calibratio
     progress("planning the check poses", 0.0)
     T_C_L = np.asarray(stored.T_C_L, float)
     poses = check_poses(devices.world.board_T_B, T_C_L, T_B_C_now, check)
-    poses = poses[planning.calibration_tour(poses, T_B_C_now)]
+    poses = poses[calibration_tour(poses, T_B_C_now)]
     p = dataclasses.replace(params, revolutions_per_pose=check.revolutions)
     capture = calibrate_capture(devices.robot, devices.lidar, devices.envelope, poses, session, progress, stop,
                                 params=p, purpose="check")

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from echogui.core import planning
+from echogui.core import calibration_planning, planning
 from echogui.core.geometry import make_T, transform_points
 from echogui.core.io import save_npz_atomic, write_cloud_ply, write_json_atomic
 from echogui.core.sweep_capture import SweepCapture
@@ -152,7 +152,7 @@ def simulate_calibration(opts: SimOptions = SimOptions()) -> tuple[dict, dict]:
     """-> (contract calibration capture arrays, truth dict)."""
     board = true_board_T_B(opts)
     ph, T_B_P, scene, patient = _scene(opts, board)
-    poses = planning.calibration_poses(opts.layout.board_T_B, n=opts.n_poses, standoff_m=opts.standoff_m,
+    poses = calibration_planning.calibration_poses(opts.layout.board_T_B, n=opts.n_poses, standoff_m=opts.standoff_m,
                                        seed=opts.seed, board_size_m=opts.layout.board_size_m)
     record_s = opts.revolutions / opts.model.rotation_hz
     steps = []
