@@ -54,15 +54,23 @@ def test_robot_data_attributes_are_set_by_the_driver():
 
 
 def _classes_with(method_names: set[str]) -> set[str]:
-    """Classes in src/ that define every one of these methods (structurally, by their source)."""
-    found = set()
+    """Classes in src/ that define every one of these methods (structurally, by their source,
+    counting what they inherit from classes in src/, e.g. URRobot from ur_state.URStateReader)."""
+    defined: dict[str, set[str]] = {}
+    bases: dict[str, list[str]] = {}
     for path in SRC.rglob("*.py"):
+        if path.name == "interfaces.py":
+            continue
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.ClassDef):
-                defined = {n.name for n in node.body if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))}
-                if method_names <= defined and path.name != "interfaces.py":
-                    found.add(node.name)
-    return found
+                defined[node.name] = {n.name for n in node.body if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))}
+                bases[node.name] = [b.id for b in node.bases if isinstance(b, ast.Name)]
+
+    def methods(name: str, seen: frozenset = frozenset()) -> set[str]:
+        up = [methods(b, seen | {name}) for b in bases.get(name, ()) if b not in seen | {name}]
+        return defined.get(name, set()).union(*up)
+
+    return {name for name in defined if method_names <= methods(name)}
 
 
 @pytest.mark.parametrize("proto", [Lidar, Robot])

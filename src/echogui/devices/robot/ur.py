@@ -5,21 +5,9 @@ our own RTDE stream in this process (same code path for the simulated controller
   deadline on a peer that accepts but never answers, so we first probe the three ports
   with plain sockets under our own timeout, then construct in a worker thread and wait for
   it with the same timeout (`RobotConnectionError` on failure; never a hang).
-- State (default `state_stream="rtde"`): `rtde_stream.RTDEStateStream`, a second RTDE client
-  on port 30004 that blocks in recv and decodes every 500 Hz package (none missed, no busy
-  polling). It wakes once per `state_batch` = 10 packages (the kernel's SO_RCVLOWAT does the
-  batching) and the block is ingested as array views of the received bytes: one lock, one
-  `PoseHistory.extend`, a few numpy calls, whatever the block's length. Why: on a busy core
-  each wake-up of a Python thread costs ~0.3 ms of cache-cold interpreter work, so the cost
-  follows the wake-up rate, not the bytes (per-package wake-ups: ~3 % of a core). The price:
-  `state()` is up to `state_batch` ticks (20 ms) older than it was; `wait_for_sample` (and
-  so `wait()`, `stop()`) switches the stream to per-package wake-ups while it waits, so a
-  state read "after an event" is not delayed by the batching. Fallback
-  `state_stream="ur_rtde"`: a thread polls RTDEReceiveInterface at `poll_hz` (costs ~5× the
-  CPU and misses samples when it runs late). Either way each new controller `timestamp`
-  goes into a `PoseHistory` on the controller clock, mapped to host monotonic time by the
-  running minimum of (host − robot) (a sample arrives after it was taken; the newest sample
-  of a batch arrived just before the read, so the bound stays as tight as per package).
+- State: `ur_state.URStateReader`, which this class extends: our own RTDE stream (or the
+  ur_rtde fallback), every sample in a `PoseHistory` on the host clock, the disconnect and
+  the stops it shows.
 - Commands: RTDEControlInterface and DashboardClient live in a child process
   (`control_process`), reached over a JSON-lines channel: ur_rtde's control client can
   abort its whole process (its reconnect thread meeting a reset peer), and there that is a
@@ -50,12 +38,9 @@ our own RTDE stream in this process (same code path for the simulated controller
   process 2.0–2.5 % of a core with these defaults (our reader 1.4–1.6 %, the rest ≈ 0.6–0.8 %),
   2.8–3.4 % with batching but the former 500 Hz / 2 ms control client, 5.0–5.3 % for the
   former per-package reader with it.
-- Disconnect: flagged when the stream's socket closes or no new sample arrived for
-  `stale_after_s` (ur_rtde getters keep returning old values after a disconnect), counted
-  from when the newest sample was taken (host clock), so a batch read late cannot extend it.
 - Motion: `execute` takes only an `ApprovedMotion` (re-verified, and it must start where the
   robot is), sends it asynchronously and `progress()` / `wait()` follow it; protective and
-  emergency stops are read from safety_mode / safety_status_bits and raised as errors.
+  emergency stops (latched by the state reader) are raised as errors.
 """
 
 from __future__ import annotations
@@ -66,24 +51,17 @@ import time
 
 import numpy as np
 
-from echogui.core.geometry import pose_vector_to_T
 from echogui.devices.robot.control_process import ControlClient
 from echogui.devices.robot.errors import (EmergencyStop, MotionFailed, MotionRejected, ProtectiveStop,
                                           RobotConnectionError, RobotDisconnected, RobotError)
 from echogui.devices.robot.rtde_stream import STATE_VARIABLES, RTDEStateStream
-from echogui.devices.robot.state import (SAFETY_BIT_ESTOP, SAFETY_BIT_PROTECTIVE_STOP, SAFETY_BIT_ROBOT_ESTOP,
-                                         SAFETY_BIT_SYSTEM_ESTOP, PoseHistory, RobotState, emergency_stopped_mask,
-                                         protective_stopped_mask)
+from echogui.devices.robot.ur_state import URStateReader
 from echogui.devices.safety import ApprovedMotion, SafetyViolation, verify_approved
 
 RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT = 30004, 29999, 30003
-_RECEIVE_VARIABLES = ["timestamp", "actual_q", "actual_qd", "actual_TCP_pose", "actual_TCP_speed", "robot_mode",
-                      "safety_mode", "runtime_state", "robot_status_bits", "safety_status_bits", "speed_scaling"]
 # A motion must start where the robot is, or the approved path is not the executed path.
 START_TOLERANCE_M = 0.002
 START_TOLERANCE_RAD = 0.01
-STATE_STREAMS = ("rtde", "ur_rtde")
-_SAMPLE_PERIOD_S = 0.002  # 500 Hz
 # ur_rtde's RTDE watchdog (setWatchdog / kickWatchdog): the controller stops the program,
 # and with it the arm, when the app has not kicked it for 1/WATCHDOG_MIN_HZ s - a pulled
 # cable, a dead command child, a hung app. Kicks come from this process (through the child),
@@ -92,9 +70,6 @@ WATCHDOG_MIN_HZ = 1.0
 WATCHDOG_KICK_S = 0.1
 STOP_TIMEOUT_S = 3.0
 _WAIT_POLL_S = 0.02  # a round trip to the command child costs ~0.3 ms of CPU there
-# Any of these set (or safety mode ≠ NORMAL) sends a block through the detailed fault checks.
-_STOP_BITS = (1 << SAFETY_BIT_PROTECTIVE_STOP | 1 << SAFETY_BIT_ESTOP | 1 << SAFETY_BIT_ROBOT_ESTOP
-              | 1 << SAFETY_BIT_SYSTEM_ESTOP)
 
 
 def _dashboard_stop(host: str, timeout_s: float = 1.0) -> bool:
@@ -133,7 +108,7 @@ def _probe(host: str, timeout_s: float) -> None:
             raise RobotConnectionError(f"robot {host}: cannot connect to port {port} ({exc.strerror or exc})") from None
 
 
-class URRobot:
+class URRobot(URStateReader):
     """`state_stream`: "rtde" (default, our blocking RTDE client, `state_batch` packages per
     wake-up) or "ur_rtde" (RTDEReceiveInterface polled at `poll_hz`, the fallback).
     `control_frequency_hz` and `control_timer_slack_s` tune RTDEControlInterface's own
@@ -142,37 +117,17 @@ class URRobot:
     def __init__(self, host: str, connect_timeout_s: float = 5.0, *, stale_after_s: float = 0.4,
                  poll_hz: float = 500.0, history_s: float = 120.0, state_stream: str = "rtde",
                  state_batch: int = 10, control_frequency_hz: float = 125.0, control_timer_slack_s: float = 0.008):
-        if state_stream not in STATE_STREAMS:
-            raise ValueError(f"state_stream must be one of {STATE_STREAMS}, got {state_stream!r}")
-        self.host = host
+        super().__init__(host, stale_after_s=stale_after_s, poll_hz=poll_hz, history_s=history_s,
+                         state_stream=state_stream, state_batch=state_batch)
         self.connect_timeout_s = connect_timeout_s
-        self.stale_after_s = stale_after_s
-        self.poll_period = 1.0 / poll_hz
-        self.state_stream = state_stream
-        self.state_batch = max(1, int(state_batch))
         self.control_frequency_hz = control_frequency_hz
         self.control_timer_slack_s = control_timer_slack_s
-        self.history = PoseHistory(int(history_s * 500))
-        self._rtde_r = None
         self._control: ControlClient | None = None
-        self._stream: RTDEStateStream | None = None
-        self._poll_thread = None
-        self._stop_poll = threading.Event()
-        self._lock = threading.Lock()
-        self._sample_event = threading.Condition(self._lock)
-        self._sample_waiters = 0  # notify only when someone waits: ingest runs 500 times a second
-        self._raw = None
-        self._last_ts = None
-        self._last_change_host = 0.0
-        self._offset = np.inf
-        self._connected = False
-        self._fault: RobotError | None = None
         self._motion: ApprovedMotion | None = None
         self._motion_op_id = None
         self._motion_seen_running = False
         self._kicker: threading.Thread | None = None
         self._stop_kicks = threading.Event()
-        self.samples_received = 0
 
     # ---------------------------------------------------------------- connection
     def connect(self, timeout_s: float | None = None) -> None:
@@ -242,28 +197,6 @@ class URRobot:
             except RobotError:
                 pass  # between states; the next kick comes 0.1 s later
 
-    def _connect_receive(self, left_s: float, timeout_s: float):
-        """RTDEReceiveInterface for the fallback stream, built in a worker thread (its
-        constructor holds the GIL and has no deadline of its own)."""
-        result: dict = {}
-
-        def work():
-            try:
-                import rtde_receive  # noqa: PLC0415 - C++ module, imported where needed
-                result["ok"] = rtde_receive.RTDEReceiveInterface(self.host, frequency=500.0,
-                                                                 variables=_RECEIVE_VARIABLES)
-            except Exception as exc:  # ur_rtde raises RuntimeError with its own text
-                result["error"] = exc
-
-        t = threading.Thread(target=work, name=f"ur-connect-{self.host}", daemon=True)
-        t.start()
-        t.join(left_s)
-        if t.is_alive() or "error" in result:
-            self._close_stream()
-            why = f"ur_rtde did not connect within {timeout_s:.1f} s" if t.is_alive() else result["error"]
-            raise RobotConnectionError(f"robot {self.host}: {why}")
-        return result["ok"]
-
     def _on_control_exit(self, description: str) -> None:
         """The command child ended without being asked (watcher thread)."""
         with self._lock:
@@ -279,18 +212,6 @@ class URRobot:
         if c is None:
             raise RobotDisconnected(f"robot {self.host}: not connected")
         return c.call(target, method, *args, timeout_s=timeout_s, **kwargs)
-
-    def _reset_stream_state(self):
-        with self._lock:
-            self._raw = None
-            self._last_ts = None
-            self._offset = np.inf
-            self._fault = None
-
-    def _close_stream(self):
-        stream, self._stream = self._stream, None
-        if stream is not None:
-            stream.close()
 
     def disconnect(self) -> None:
         self._stop_kicks.set()
@@ -321,20 +242,8 @@ class URRobot:
             t.start()
             t.join(timeout=3.0)
 
-    def is_connected(self) -> bool:
-        age = time.monotonic() - self._last_change_host
-        if self._connected and age > self.stale_after_s:
-            self._mark_disconnected(f"no new state for {age * 1000:.0f} ms")
-            return False
-        return self._connected and not isinstance(self._fault, RobotDisconnected)
-
-    def _mark_disconnected(self, why: str):
-        with self._lock:
-            first = not isinstance(self._fault, RobotDisconnected)
-            if first:
-                self._fault = RobotDisconnected(f"robot {self.host}: state stream lost ({why})")
-            if self._sample_waiters:
-                self._sample_event.notify_all()
+    def _mark_disconnected(self, why: str) -> bool:
+        first = super()._mark_disconnected(why)
         control = self._control
         if first and control is not None:
             # We cannot see the robot: its command child goes too. A call blocked in ur_rtde
@@ -342,159 +251,7 @@ class URRobot:
             # watchdog stops the program (a robot we cannot see must not move). A reconnect
             # starts a new child.
             control.abandon()
-
-    # ---------------------------------------------------------------- state stream
-    def _ingest(self, ts: np.ndarray, poses: np.ndarray, safety_mode: np.ndarray, sbits: np.ndarray, raw,
-                now: float) -> None:
-        """A block of controller samples in order (either stream; K ≥ 1 rows, any numeric
-        dtype, e.g. big-endian views of the wire bytes): history, clock offset, faults.
-        Samples whose timestamp is not newer are dropped (a repeated timestamp is no sign of
-        life); `raw` is the newest sample, for `state()`. The common case (timestamps
-        increasing, safety normal) is a handful of numpy calls per block, whatever its length."""
-        last = self._last_ts
-        if last is not None and ts[0] < last - 1.0:  # controller restarted: its clock began again
-            self.history.clear()
-            self._last_ts = last = None
-            self._offset = np.inf
-        kept = self.history.extend(ts, poses)  # drops what is not newer, as below
-        if kept < len(ts):  # repeated or out-of-order timestamps, or a restart inside the block
-            ts = np.asarray(ts, dtype=float)
-            prev = np.concatenate(([-np.inf if last is None else last], ts[:-1]))
-            restart = np.flatnonzero(ts < prev - 1.0)
-            if restart.size:  # rare: account for the samples before it, then start afresh
-                r = int(restart[0])
-                for part, part_raw in ((slice(0, r), None), (slice(r, None), raw)):
-                    self.history.clear()
-                    self._last_ts = None
-                    self._offset = np.inf
-                    self._ingest(ts[part], poses[part], safety_mode[part], sbits[part], part_raw, now)
-                return
-            keep = ts > np.maximum.accumulate(prev)
-            if not keep.any():
-                return
-            ts, safety_mode, sbits = ts[keep], np.asarray(safety_mode)[keep], np.asarray(sbits)[keep]
-        ts_new = float(ts[-1])
-        offset = min(self._offset, now - ts_new)
-        self._offset = offset
-        self.history.offset = offset
-        self._last_ts = ts_new
-        # Staleness counts from when the newest sample was taken (host clock), not from when
-        # a batch was read: a batch the reader picked up late must not extend the deadline.
-        self._last_change_host = ts_new + offset
-        estop = pstop = False
-        if (safety_mode != 1).any() or (sbits & _STOP_BITS).any():
-            estop = bool(emergency_stopped_mask(safety_mode, sbits).any())
-            pstop = not estop and bool(protective_stopped_mask(safety_mode, sbits).any())
-        with self._lock:
-            self.samples_received += len(ts)
-            if raw is not None:
-                self._raw = raw
-            if estop:
-                if not isinstance(self._fault, EmergencyStop):
-                    sm = int(np.asarray(safety_mode)[emergency_stopped_mask(safety_mode, sbits)][0])
-                    self._fault = EmergencyStop(f"robot {self.host}: emergency stop (safety mode {sm})")
-            elif pstop:
-                if not isinstance(self._fault, (ProtectiveStop, EmergencyStop)):
-                    self._fault = ProtectiveStop(f"robot {self.host}: protective stop")
-            if self._sample_waiters:
-                self._sample_event.notify_all()
-
-    def _on_rtde_block(self, block, t_recv: float) -> None:
-        # Strided views of the received bytes (no copies, no per-sample Python); the state
-        # tuple is decoded in state(), for the one sample somebody reads.
-        self._ingest(block.column("timestamp"), block.column("actual_TCP_pose"), block.column("safety_mode"),
-                     block.column("safety_status_bits"), block, t_recv)
-
-    def _poll(self):
-        """Fallback stream: poll RTDEReceiveInterface (it only keeps the newest sample)."""
-        r = self._rtde_r
-        period = self.poll_period
-        next_t = time.monotonic()
-        while not self._stop_poll.is_set():
-            try:
-                ts = r.getTimestamp()
-                alive = r.isConnected()
-            except Exception:
-                alive, ts = False, self._last_ts
-            # Read the clock after the sample: host − robot must never come out smaller than
-            # the true offset (a preemption before the read would otherwise lower the minimum).
-            now = time.monotonic()
-            if ts != self._last_ts and alive:
-                pose = r.getActualTCPPose()
-                safety_mode = r.getSafetyMode()
-                sbits = r.getSafetyStatusBits()
-                self._ingest(np.array([ts]), np.array([pose]), np.array([safety_mode]), np.array([sbits]),
-                             (ts, pose, safety_mode, sbits), now)
-            elif self._connected and (not alive or now - self._last_change_host > self.stale_after_s):
-                age = now - self._last_change_host
-                self._mark_disconnected(f"{'socket closed' if not alive else 'no new state'} for {age * 1000:.0f} ms")
-            next_t += period
-            delay = next_t - time.monotonic()
-            if delay < -0.05:
-                next_t = time.monotonic()
-            elif delay > 0:
-                time.sleep(delay)
-
-    def wait_for_sample(self, t_host: float, timeout_s: float = 1.0) -> bool:
-        """Block until a sample taken at or after host time `t_host` has arrived (True), or
-        `timeout_s` passes (False). Use it to read the state after an event, e.g. a stop.
-        While anybody waits, the stream wakes per package, so batching adds no delay here."""
-        stream = self._stream
-        with self._lock:
-            if self._last_ts is not None and self._last_ts + self._offset >= t_host:
-                return True
-            self._sample_waiters += 1
-            if stream is not None and self._sample_waiters == 1:
-                stream.set_batch(1)
-            try:
-                return self._sample_event.wait_for(
-                    lambda: self._last_ts is not None and self._last_ts + self._offset >= t_host, timeout_s)
-            finally:
-                self._sample_waiters -= 1
-                if stream is not None and self._sample_waiters == 0:
-                    stream.set_batch(self.state_batch)
-
-    def state(self) -> RobotState:
-        with self._lock:
-            raw = self._raw
-            offset = self._offset
-        if raw is None or not self._connected:
-            raise RobotDisconnected(f"robot {self.host}: not connected")
-        if self.state_stream == "rtde":
-            f = raw.fields  # raw: the last PackageBlock; its newest package is the state
-            v = raw.values(-1)
-            st = RobotState(t_host=v[f["timestamp"]] + offset,
-                            T_B_C=pose_vector_to_T(np.array(v[f["actual_TCP_pose"]])),
-                            q=np.array(v[f["actual_q"]]), robot_mode=v[f["robot_mode"]],
-                            safety_mode=v[f["safety_mode"]], runtime_state=v[f["runtime_state"]],
-                            t_robot=v[f["timestamp"]], qd=np.array(v[f["actual_qd"]]),
-                            tcp_speed=np.array(v[f["actual_TCP_speed"]]),
-                            robot_status_bits=v[f["robot_status_bits"]],
-                            safety_status_bits=v[f["safety_status_bits"]], speed_scaling=v[f["speed_scaling"]])
-        else:
-            r = self._rtde_r
-            if r is None:
-                raise RobotDisconnected(f"robot {self.host}: not connected")
-            ts, pose, safety_mode, sbits = raw
-            st = RobotState(t_host=ts + offset, T_B_C=pose_vector_to_T(np.array(pose)),
-                            q=np.array(r.getActualQ()), robot_mode=r.getRobotMode(), safety_mode=safety_mode,
-                            runtime_state=r.getRuntimeState(), t_robot=ts, qd=np.array(r.getActualQd()),
-                            tcp_speed=np.array(r.getActualTCPSpeed()), robot_status_bits=r.getRobotStatus(),
-                            safety_status_bits=sbits, speed_scaling=r.getSpeedScaling())
-        if not self.is_connected():
-            return RobotState(**{**st.__dict__, "connected": False})
-        return st
-
-    def fault(self) -> RobotError | None:
-        """The active fault (ProtectiveStop, EmergencyStop, RobotDisconnected) or None."""
-        self.is_connected()  # staleness is a fault even between two polls
-        with self._lock:
-            return self._fault
-
-    def _raise_fault(self):
-        f = self.fault()
-        if f is not None:
-            raise f
+        return first
 
     # ---------------------------------------------------------------- motion
     def execute(self, motion: ApprovedMotion) -> None:
@@ -576,15 +333,6 @@ class URRobot:
             if time.monotonic() >= deadline:
                 return False
             time.sleep(_WAIT_POLL_S)
-
-    def _sync_state(self):
-        """The control and state streams are separate connections: after the control side
-        reports an event (motion done, stopped), wait for a state sample taken after it so
-        `state()` shows the robot as it is now. By controller time, not by counting
-        samples: under load the samples next in the socket can be older than the event.
-        One tick of margin covers the host-time mapping's ≤ one-way-latency overestimate;
-        the timeout only matters when the stream is dead (then state() says so anyway)."""
-        self.wait_for_sample(time.monotonic() + _SAMPLE_PERIOD_S, timeout_s=1.0)
 
     def stop(self, deceleration: float | None = None) -> None:
         """Stop the current motion along its path (stopL for linear, stopJ for joint)."""
