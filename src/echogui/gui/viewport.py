@@ -1,10 +1,8 @@
 """The embedded 3D view, in the robot base frame {B}, metres.
 
-Scene layers by name: bed, safety plane, TCP frame + LiDAR scan plane, sweep paths, live
-points, calibration lines, and the Estimate stages (raw, preprocessed, aligned template,
-p_S + normal + probe frame). Each layer can be shown/hidden. The layers' meshes are built
-without Qt (`echogui.drawing`); this widget puts them on screen through VTK's native Qt
-widget (`gui.vtk_view`, which says why not pyvistaqt's).
+The scene itself, its layers and what they show, has no Qt (`drawing.scene.Scene`); this
+widget is that scene on VTK's native Qt widget (`gui.vtk_view`, which says why not
+pyvistaqt's), with the frames' throttle, the render thread and the mouse's picks.
 
 Frames are drawn on a render thread, because under Xvfb/llvmpipe one frame takes 20-160 ms
 and the GUI thread (STOP included) must not wait for it. Every update only marks the view
@@ -23,37 +21,20 @@ let an OpenGL context move between threads must not cost the operator the 3D vie
 
 from __future__ import annotations
 
-import functools
 import os
 import time
 
 import numpy as np
-import pyvista as pv
 from PySide6.QtCore import QTimer, Signal, Slot
 from PySide6.QtWidgets import QVBoxLayout, QWidget
 
-from echogui.core.geometry import SECTOR_DEG
-from echogui.drawing import meshes
-from echogui.drawing import robot as robot_drawing
-from echogui.drawing.meshes import COLOURS, Glyph
-from echogui.drawing.points import StreamSample, decimate
-from echogui.gui.vtk_view import LiveCloud, RenderThread, ViewPlotter
+from echogui.drawing.scene import Scene
+from echogui.gui.vtk_view import RenderThread, ViewPlotter
 
 
-def _scene(fn):
-    """A Viewport method that touches VTK: it holds the scene lock (waits for a frame being
-    drawn on the render thread, if any)."""
-
-    @functools.wraps(fn)
-    def locked(self, *args, **kwargs):
-        with self.plotter.lock:
-            return fn(self, *args, **kwargs)
-
-    return locked
-
-
-class Viewport(QWidget):
-    """The 3D view. `point_picked(xyz)` is emitted for picks on the pickable cloud."""
+class Viewport(QWidget, Scene):
+    """The 3D view: the scene (`drawing.scene.Scene`) on screen. `point_picked(xyz)` is emitted
+    for picks on the pickable cloud."""
 
     point_picked = Signal(object)
 
@@ -72,7 +53,7 @@ class Viewport(QWidget):
         lay = QVBoxLayout(self)
         lay.setContentsMargins(0, 0, 0, 0)
         lay.addWidget(self.plotter.interactor)
-        self.max_display_points = int(max_display_points)
+        Scene.__init__(self, self.plotter, max_display_points)
         self._render_timer = QTimer(self)
         self._render_timer.setObjectName("viewport-render-timer")
         self._render_timer.setSingleShot(True)
@@ -82,24 +63,8 @@ class Viewport(QWidget):
         self.last_render_s = 0.0
         self.render_count = 0
         self._dirty = False
-        self._closed = False
         self._frame_busy = False  # a frame is being drawn on the render thread
-        self._layers: dict[str, list[str]] = {}  # layer -> actor names
-        self._visible: dict[str, bool] = {}
-        # live points: the GUI thread's sample of the stream, copied into VTK's buffer at the next frame
-        self._live = StreamSample(self.max_display_points)
-        self._live_pending = False
-        self._live_cloud: LiveCloud | None = None
-        self._pending_place: dict[str, np.ndarray] = {}  # layer -> pose for the next frame
-        self._pending_actor_place: dict[str, np.ndarray] = {}  # actor -> pose for the next frame
-        self._robot_q = None  # joint angles last given to show_robot
-        self.robot_updates = 0  # joint states written into the scene (benchmarks)
-        self._tcp_last = None  # (T_B_C, T_C_L) last drawn by show_tcp
-        self._fan_key = None
-        self._pick_layer: str | None = None
-        self._pick_points: np.ndarray | None = None
         self._press_pos = None
-        self._picker = None
         self.plotter.add_axes()
         iren = self.plotter.iren
         if iren is not None:
@@ -186,29 +151,7 @@ class Viewport(QWidget):
             return self.plotter.grab_image()
 
     def _apply_pending(self) -> None:
-        """Write the changes kept for the next frame into VTK (scene lock held)."""
-        if self._live_pending:
-            self._live_pending = False
-            new = self._live_cloud is None or not self.has_layer("live")
-            if new:
-                self._live_cloud = LiveCloud(self.max_display_points)
-            self._live_cloud.update(self._live.points)
-            if new:
-                self._add("live", self._live_cloud.poly, color=COLOURS["live"], point_size=2.0,
-                          render_points_as_spheres=False, pickable=False)
-                actor = self.plotter.actors.get("live")
-                if actor is not None:  # the data VTK draws is the buffer updated in place
-                    actor.GetMapper().SetInputData(self._live_cloud.poly)
-        for layer, T in self._pending_place.items():
-            self._set_user_matrix(layer, T)
-        self._pending_place.clear()
-        if self._pending_actor_place:
-            self.robot_updates += 1
-            for name, T in self._pending_actor_place.items():
-                actor = self.plotter.actors.get(name)
-                if actor is not None:
-                    actor.SetUserMatrix(_vtk_matrix(T))
-            self._pending_actor_place.clear()
+        Scene._apply_pending(self)
         self.plotter.interactor.apply_resize()
 
     def close_viewport(self) -> None:
@@ -229,306 +172,9 @@ class Viewport(QWidget):
         self.close_viewport()
         super().closeEvent(event)
 
-    # --- layers ---------------------------------------------------------------------
-    def layers(self) -> list[str]:
-        return list(self._layers)
-
-    def has_layer(self, layer: str) -> bool:
-        return layer in self._layers
-
-    def is_visible(self, layer: str) -> bool:
-        return self._visible.get(layer, False)
-
-    @_scene
-    def set_visible(self, layer: str, visible: bool) -> None:
-        self._visible[layer] = bool(visible)
-        for name in self._layers.get(layer, []):
-            actor = self.plotter.actors.get(name)
-            if actor is not None:
-                actor.SetVisibility(bool(visible))
-        self.request_render()
-
-    @_scene
-    def clear_layer(self, layer: str) -> None:
-        if layer == "live":  # the display only; the next block starts a new layer
-            self._live_pending = False
-            self._live_cloud = None
-        self._pending_place.pop(layer, None)
-        if layer == "robot":
-            self._robot_q = None
-        for name in self._layers.pop(layer, []):
-            self._pending_actor_place.pop(name, None)
-            self.plotter.remove_actor(name, render=False)
-        self.request_render()
-
-    def _add_glyphs(self, layer: str, glyphs: list[Glyph]) -> None:
-        for g in glyphs:
-            self._add(layer, g.mesh, name_suffix=g.suffix, pickable=False, **g.style)
-
-    @_scene
-    def _add(self, layer: str, mesh, name_suffix: str = "", **kw) -> None:
-        name = f"{layer}{name_suffix}"
-        kw.setdefault("reset_camera", False)
-        kw.setdefault("lighting", False)
-        self.plotter.add_mesh(mesh, name=name, render=False, **kw)
-        names = self._layers.setdefault(layer, [])
-        if name not in names:
-            names.append(name)
-        visible = self._visible.setdefault(layer, True)
-        actor = self.plotter.actors.get(name)
-        if actor is not None:
-            actor.SetVisibility(visible)
-        self.request_render()
-
-    @_scene
-    def set_points(self, layer: str, points: np.ndarray, color: str | None = None,
-                   point_size: float = 2.0, pickable: bool = False, decimate_display: bool = True) -> None:
-        pts = np.asarray(points, dtype=float).reshape(-1, 3)
-        if len(pts) == 0:
-            self.clear_layer(layer)
-            return
-        shown = decimate(pts, self.max_display_points) if decimate_display else pts
-        cloud = pv.PolyData(shown)
-        names = self._layers.get(layer, [])
-        actor = self.plotter.actors.get(names[0]) if len(names) == 1 else None
-        if actor is not None and color is None:
-            # Same layer again (live points at 10 Hz): swap the data under the existing actor,
-            # which costs far less than building a new actor with add_mesh.
-            actor.GetMapper().SetInputData(cloud)
-            self.request_render()
-        else:
-            self.clear_layer(layer)
-            self._add(layer, cloud, color=color or COLOURS.get(layer, "#444444"), point_size=point_size,
-                      render_points_as_spheres=False, pickable=pickable)
-        if pickable:
-            self._pick_layer = layer
-            self._pick_points = shown
-
-    @_scene
-    def reset_camera(self) -> None:
-        self.plotter.reset_camera(render=False)
-        self.request_render()
-
-    @_scene
-    def focus_on(self, points: np.ndarray, radius_m: float | None = None,
-                 direction=(0.8, -0.9, 1.0)) -> None:
-        """Look at these points from the patient's left, above and toward the feet (the robot's side)."""
-        pts = np.asarray(points, float).reshape(-1, 3)
-        if len(pts) == 0:
-            return
-        lo, hi = np.percentile(pts, 2, axis=0), np.percentile(pts, 98, axis=0)
-        centre = 0.5 * (lo + hi)
-        r = radius_m if radius_m is not None else max(0.15, 0.5 * float(np.linalg.norm(hi - lo)))
-        d = np.asarray(direction, float)
-        d /= np.linalg.norm(d)
-        cam = self.plotter.camera
-        cam.focal_point = tuple(centre)
-        cam.position = tuple(centre + 3.2 * r * d)
-        cam.up = (0.0, 0.0, 1.0)
-        self.plotter.renderer.ResetCameraClippingRange()
-        self.request_render()
-
-    @_scene
-    def view_isometric(self) -> None:
-        self.plotter.view_isometric(render=False)
-        self.plotter.reset_camera(render=False)
-        self.request_render()
-
-    # --- static scene ---------------------------------------------------------------
-    @_scene
-    def show_bed(self, vertices: np.ndarray | None = None, faces: np.ndarray | None = None,
-                 bounds_m: tuple | None = None) -> None:
-        # Opaque on purpose: a translucent actor adds a render pass to every frame (llvmpipe).
-        self._add("bed", meshes.bed(vertices, faces, bounds_m), color=COLOURS["bed"], pickable=False)
-
-    @_scene
-    def show_mesh(self, layer: str, vertices: np.ndarray, faces: np.ndarray, color: str = "#cccccc",
-                  opacity: float = 1.0) -> None:
-        self._add(layer, meshes.triangle_mesh(vertices, faces), color=color, opacity=opacity, pickable=False)
-
-    @_scene
-    def show_safety_plane(self, point_m: np.ndarray, normal: np.ndarray, size_m: float = 1.2) -> None:
-        self._add("safety_plane", meshes.plane_grid(point_m, normal, size_m), color=COLOURS["safety_plane"],
-                  line_width=1.5, pickable=False)
-
-    def show_tcp(self, T_B_C: np.ndarray, T_C_L: np.ndarray | None = None,
-                 sector_deg: tuple[float, float] = SECTOR_DEG, range_m: float = 0.5) -> None:
-        """TCP axes and, when the extrinsics are known, the LiDAR's scan sector as a fan.
-
-        Called at the status rate (5 Hz) for as long as the devices are connected: the actors
-        are built once (in the TCP and LiDAR frames) and then only moved, by their user
-        matrix; an unchanged pose costs nothing (no render is requested)."""
-        T_B_C = np.asarray(T_B_C, float)
-        T_C_L = None if T_C_L is None else np.asarray(T_C_L, float)
-        last = self._tcp_last
-        if (last is not None and np.array_equal(last[0], T_B_C) and
-                ((last[1] is None and T_C_L is None) or
-                 (last[1] is not None and T_C_L is not None and np.array_equal(last[1], T_C_L)))
-                and self.has_layer("tcp") and (T_C_L is None or self.has_layer("scan_plane"))):
-            return
-        self._tcp_last = (T_B_C.copy(), None if T_C_L is None else T_C_L.copy())
-        if not self.has_layer("tcp"):
-            self._add_glyphs("tcp", meshes.frame_axes())
-        self._place("tcp", T_B_C)
-        if T_C_L is None:
-            if self.has_layer("scan_plane"):
-                self.clear_layer("scan_plane")
-            return
-        if not self.has_layer("scan_plane") or self._fan_key != (tuple(sector_deg), range_m):
-            self.clear_layer("scan_plane")
-            self._add("scan_plane", meshes.scan_fan(sector_deg, range_m), color=COLOURS["scan_plane"],
-                      line_width=1.0, pickable=False)
-            self._fan_key = (tuple(sector_deg), range_m)
-        self._place("scan_plane", T_B_C @ T_C_L)
-
-    def _place(self, layer: str, T: np.ndarray) -> None:
-        """Move a layer's actors (defined in their own frame) to pose T in {B}, at the next frame
-        (the TCP moves at the status rate: no waiting for a frame being drawn)."""
-        self._pending_place[layer] = np.array(T, float)
-        self.request_render()
-
-    def _set_user_matrix(self, layer: str, T: np.ndarray) -> None:
-        m = _vtk_matrix(T)
-        for name in self._layers.get(layer, []):
-            actor = self.plotter.actors.get(name)
-            if actor is not None:
-                actor.SetUserMatrix(m)
-
-    # --- the robot ---------------------------------------------------------------------
-    def show_robot(self, q, tcp_offset_m: float | None = None) -> None:
-        """The UR5e at joint angles q (rad). Called at the robot pose rate (20 Hz) while
-        connected: the parts' meshes are built once (`drawing.robot.arm_parts`) and then only
-        moved, by their user matrices, written at the next frame hand-off (no waiting for a frame
-        being drawn, no VTK call here); an unchanged q costs nothing."""
-        q = np.asarray(q, float).reshape(6)
-        if self._closed or not np.all(np.isfinite(q)):
-            return
-        if self._robot_q is not None and np.array_equal(self._robot_q, q) and self.has_layer("robot"):
-            return
-        offset = robot_drawing.kin.DEFAULT_TCP_OFFSET_M if tcp_offset_m is None else float(tcp_offset_m)
-        if not self.has_layer("robot"):
-            self._build_robot(offset)
-        self._robot_q = q.copy()
-        poses = robot_drawing.part_poses(q, offset)
-        for i, T in enumerate(poses):
-            self._pending_actor_place[f"robot_{i}"] = T
-        self.request_render()
-
-    @_scene
-    def _build_robot(self, tcp_offset_m: float) -> None:
-        for i, part in enumerate(robot_drawing.arm_parts(tcp_offset_m)):
-            # lit (a headlight): a solid without shading cannot be read as one
-            self._add("robot", part.mesh, name_suffix=f"_{i}", color=part.colour, pickable=False, lighting=True,
-                      smooth_shading=False)
-        self._ensure_headlight()
-
-    def _ensure_headlight(self) -> None:
-        if getattr(self, "_headlight", None) is None:
-            light = pv.Light(light_type="headlight", intensity=0.9)
-            self.plotter.add_light(light)
-            self._headlight = light
-
-    @_scene
-    def show_motion_plan(self, motions: list, reasons: tuple[str, ...] = ()) -> None:
-        """A plan before it moves: the arm's swept envelope, green where the gate approved a
-        motion and red where it refused it (`drawing.robot.PlannedMotion`s)."""
-        self.clear_layer("plan")
-        if motions:
-            self._add_glyphs("plan", robot_drawing.swept_envelope(list(motions)))
-
-    # --- live points ------------------------------------------------------------------
-    def clear_live_points(self) -> None:
-        self._live.clear()
-        self.clear_layer("live")
-
-    def append_live_points(self, points: np.ndarray) -> None:
-        """Add streamed points. The display keeps a uniform random sample of everything seen
-        (reservoir sampling, in place in a preallocated buffer), so the cost of an update does
-        not grow with the sweep; VTK gets the sample at the next frame (no VTK call here)."""
-        pts = np.asarray(points, float).reshape(-1, 3)
-        if len(pts) == 0:
-            return
-        self._live.add(pts)
-        self._live_pending = True
-        self.request_render()
-
-    @property
-    def live_point_count(self) -> int:
-        return self._live.seen
-
-    # --- calibration, paths, pose ----------------------------------------------------
-    @_scene
-    def show_paths(self, paths: list[tuple[np.ndarray, np.ndarray, bool]]) -> None:
-        """Planned sweep paths as (start_xyz, end_xyz, approved) — green if approved, red if not."""
-        self.clear_layer("paths")
-        self._add_glyphs("paths", meshes.sweep_paths(paths))
-
-    @_scene
-    def show_probe_pose(self, point_m: np.ndarray, normal: np.ndarray, T_B_probe: np.ndarray | None = None,
-                        precontact_m: np.ndarray | None = None, arrow_m: float = 0.08) -> None:
-        self.clear_layer("probe")
-        self._add_glyphs("probe", meshes.probe_pose(point_m, normal, T_B_probe, precontact_m, arrow_m))
-
-    @_scene
-    def show_marker(self, point_m: np.ndarray | None) -> None:
-        if point_m is None:
-            self.clear_layer("marker")
-            return
-        self._add("marker", meshes.marker(point_m), color=COLOURS["marker"], pickable=False)
-
     # --- picking --------------------------------------------------------------------
-    @_scene
-    def set_pick_enabled(self, layer: str | None) -> None:
-        """Clicks pick on this point layer (None: clicks only move the camera)."""
-        self._pick_layer = layer
-        self._pick_points = None
-        if layer is not None:
-            for name in self._layers.get(layer, []):
-                actor = self.plotter.actors.get(name)
-                if actor is not None:
-                    pts = actor.GetMapper().GetInput().GetPoints()
-                    from vtkmodules.util.numpy_support import vtk_to_numpy
-
-                    self._pick_points = vtk_to_numpy(pts.GetData()).astype(float)
-
-    @_scene
-    def world_to_display(self, point_m: np.ndarray) -> tuple[float, float]:
-        """Display coordinates (VTK convention: origin bottom-left) of a point in {B}."""
-        ren = self.plotter.renderer
-        ren.SetWorldPoint(*np.asarray(point_m, float), 1.0)
-        ren.WorldToDisplay()
-        x, y, _ = ren.GetDisplayPoint()
-        return float(x), float(y)
-
-    @_scene
-    def pick_at_display(self, x: float, y: float) -> np.ndarray | None:
-        """Pick the cloud point under display position (x, y); used by clicks and tests."""
-        if self._pick_layer is None or self._closed:
-            return None
-        import vtkmodules.vtkRenderingCore as rc
-
-        if self._picker is None:
-            self._picker = rc.vtkPointPicker()
-            self._picker.SetTolerance(0.01)
-            self._picker.PickFromListOn()
-        self._picker.InitializePickList()
-        actors = [self.plotter.actors.get(n) for n in self._layers.get(self._pick_layer, [])]
-        actors = [a for a in actors if a is not None and a.GetVisibility()]
-        if not actors:
-            return None
-        for a in actors:
-            self._picker.AddPickList(a)
-        self._apply_pending()
-        self.plotter.render()  # the picker reads the current camera; make sure it is up to date
-        if not self._picker.Pick(float(x), float(y), 0.0, self.plotter.renderer):
-            return None
-        pid = self._picker.GetPointId()
-        if pid < 0:
-            return None
-        data = self._picker.GetDataSet()
-        point = np.array(data.GetPoint(pid), dtype=float)
+    def on_picked(self, point: np.ndarray) -> None:
         self.point_picked.emit(point)
-        return point
 
     def _event_position(self):
         # pyvista hands observers the interactor style; the position lives on the interactor
@@ -546,13 +192,3 @@ class Viewport(QWidget):
         self._press_pos = None
         if abs(x1 - x0) + abs(y1 - y0) <= 3:
             self.pick_at_display(x1, y1)
-
-
-def _vtk_matrix(T: np.ndarray):
-    import vtkmodules.vtkCommonMath as cm
-
-    m = cm.vtkMatrix4x4()
-    for r in range(4):
-        for c in range(4):
-            m.SetElement(r, c, float(T[r, c]))
-    return m

@@ -25,7 +25,6 @@ import threading
 from typing import Callable
 
 import numpy as np
-import pyvista as pv
 from pyvista.plotting.plotter import BasePlotter
 from pyvista.plotting.render_window_interactor import RenderWindowInteractor
 from PySide6.QtCore import QThread, Signal
@@ -300,42 +299,3 @@ class RenderThread(QThread):
             finally:
                 self._finished()
                 self.frame_done.emit()
-
-
-class LiveCloud:
-    """The live points' VTK data: one preallocated float32 buffer that VTK reads in place, and
-    vertex cells for the first n points. An update copies the reservoir into the buffer; the
-    cells are rebuilt only while the reservoir fills (its size changes)."""
-
-    def __init__(self, capacity: int):
-        import vtkmodules.vtkCommonCore as cc
-
-        self.buf = np.zeros((max(1, int(capacity)), 3), np.float32)
-        self.poly = pv.PolyData()
-        self.n = -1
-        self._pts = cc.vtkPoints()
-        self._pts.SetDataTypeToFloat()
-        self.poly.SetPoints(self._pts)
-
-    def update(self, points: np.ndarray) -> None:
-        import vtkmodules.vtkCommonCore as cc
-        import vtkmodules.vtkCommonDataModel as dm
-        from vtkmodules.util.numpy_support import numpy_to_vtk, numpy_to_vtkIdTypeArray
-
-        n = min(len(points), len(self.buf))
-        self.buf[:n] = points[:n]
-        if n != self.n:
-            self.n = n
-            self._view = self.buf[:n]  # VTK reads this memory; keep the view alive
-            arr = numpy_to_vtk(self._view, deep=False, array_type=cc.VTK_FLOAT)
-            self._pts.SetData(arr)
-            cells = dm.vtkCellArray()
-            cells.SetData(numpy_to_vtkIdTypeArray(np.arange(n + 1, dtype=np.int64), deep=True),
-                          numpy_to_vtkIdTypeArray(np.arange(n, dtype=np.int64), deep=True))
-            self.poly.SetVerts(cells)
-        else:
-            self._pts.GetData().Modified()
-            self._pts.Modified()
-        self.poly.Modified()
-
-
