@@ -168,3 +168,12 @@ def swept_envelope(motions, samples: int = 16, ghosts: int = 5,
         out.append(Glyph(f"_{tag}_lines", pv.PolyData(P, lines=np.concatenate([np.asarray(x) for x in lines])),
                          {"color": colour, "line_width": 2}))
     return out
+
+
+def plan_view(paths, *extra_points) -> tuple[np.ndarray, float]:
+    """What to look at to see a whole plan (`PlannedPath`s) from `PLAN_VIEW`: the arm's joints
+    where each motion starts and where it ends, and `extra_points` (e.g. the chest under the
+    sweeps, the target); and the radius that keeps them all in view (at least 0.4 m)."""
+    arm = [skeleton(q) for p in paths if len(p.q_path) for q in (p.q_path[0], p.q_path[-1])]
+    show = np.vstack([*arm, *(np.asarray(e, float).reshape(-1, 3) for e in extra_points)])
+    return show, max(0.4, 0.9 * float(np.ptp(show, axis=0).max()))

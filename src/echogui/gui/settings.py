@@ -18,7 +18,7 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
-from echogui.workflow.settings import AppSettings, acquisition_defaults
+from echogui.workflow.settings import AppSettings, acquisition_defaults, stored_settings
 
 ORGANISATION = "echogui"
 APPLICATION = "echogui"
@@ -31,27 +31,7 @@ def _qsettings() -> QSettings:
 
 def load_settings() -> AppSettings:
     s = _qsettings()
-    out = AppSettings()
-    for f in dataclasses.fields(AppSettings):
-        if not s.contains(f.name):
-            continue
-        raw = s.value(f.name)
-        default = getattr(out, f.name)
-        try:
-            if isinstance(default, bool):
-                value = raw if isinstance(raw, bool) else str(raw).lower() in ("1", "true", "yes")
-            elif isinstance(default, float):
-                value = float(raw)
-            elif isinstance(default, list):
-                value = [] if raw in (None, "") else ([raw] if isinstance(raw, str) else list(raw))
-            else:
-                value = str(raw)
-        except (TypeError, ValueError):
-            continue  # a hand-edited or older file must not stop the app from starting
-        setattr(out, f.name, value)
-    if out.profile not in ("simulated", "hardware"):
-        out.profile = "simulated"
-    return out
+    return stored_settings({f.name: s.value(f.name) for f in dataclasses.fields(AppSettings) if s.contains(f.name)})
 
 
 def save_settings(settings: AppSettings) -> None:

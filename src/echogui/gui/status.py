@@ -2,20 +2,13 @@
 
 from __future__ import annotations
 
-import numpy as np
 from PySide6.QtCore import Slot
 from PySide6.QtWidgets import QFrame, QGridLayout, QLabel, QSizePolicy, QWidget
-from scipy.spatial.transform import Rotation
 
-from echogui.workflow.status import DeviceStatus
+from echogui.workflow.status import DeviceStatus, StatusLine, lidar_line, robot_line, tcp_text
 
 OK, WARN, BAD, OFF = "#2f9e44", "#f08c00", "#e03131", "#868e96"
-GOOD_SAFETY = {"NORMAL", "REDUCED", "1", "2", "SAFETY_MODE_NORMAL", "SAFETY_MODE_REDUCED"}
-
-
-def _short(text, n: int = 48) -> str:
-    text = str(text)
-    return text if len(text) <= n else text[: n - 1] + "…"
+COLOURS = {"ok": OK, "warn": WARN, "bad": BAD, "off": OFF}
 
 
 def _dot(colour: str) -> str:
@@ -56,30 +49,16 @@ class StatusArea(QFrame):
     @Slot(object)
     def update_status(self, snap: DeviceStatus) -> None:
         self.last_snapshot = snap
-        lidar = snap.lidar
-        if lidar is None:
-            self.lidar.setText(f"{_dot(OFF)} not connected")
-        elif not lidar.connected:
-            self.lidar.setText(f"{_dot(BAD)} {_short(lidar.error or 'lost')}")
-            self.lidar.setToolTip(lidar.error)
-        else:
-            health = self.lidar_health or "?"
-            colour = OK if health.lower() == "good" else WARN
-            rate_s = (f"scanning {lidar.samples_per_s / 1000:.1f} kS/s, {lidar.rpm / 60:.1f} Hz" if lidar.scanning
-                      else "idle")
-            self.lidar.setText(f"{_dot(colour)} health {health}, {rate_s}")
+        _show(self.lidar, lidar_line(snap.lidar, self.lidar_health))
+        _show(self.robot, robot_line(snap.robot))
         robot = snap.robot
         if robot is None:
-            self.robot.setText(f"{_dot(OFF)} not connected")
             self.tcp.setText("—")
-        elif not robot.connected:
-            self.robot.setText(f"{_dot(BAD)} {_short(robot.error or 'lost')}")
-            self.robot.setToolTip(robot.error)
-        else:
-            colour = OK if robot.safety_mode.upper() in GOOD_SAFETY else BAD
-            self.robot.setText(f"{_dot(colour)} mode {robot.robot_mode}, safety {robot.safety_mode}")
-            if robot.T_B_C is not None:
-                p = 1000.0 * robot.T_B_C[:3, 3]
-                rv = np.rad2deg(Rotation.from_matrix(robot.T_B_C[:3, :3]).as_rotvec())
-                self.tcp_text.set(f"({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) mm  rotvec ({rv[0]:.1f}, {rv[1]:.1f}, "
-                                  f"{rv[2]:.1f})°")
+        elif robot.connected and robot.T_B_C is not None:
+            self.tcp_text.set(tcp_text(robot.T_B_C))
+
+
+def _show(label: QLabel, line: StatusLine) -> None:
+    label.setText(f"{_dot(COLOURS[line.level])} {line.text}")
+    if line.tooltip is not None:
+        label.setToolTip(line.tooltip)

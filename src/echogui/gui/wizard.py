@@ -18,7 +18,7 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
-from echogui.workflow.steps import STEPS, TITLES, StepState, step_states
+from echogui.workflow.steps import STEPS, TITLES, StepState, neighbour, step_states
 
 STATE_COLOURS = {
     StepState.LOCKED: "#adb5bd",
@@ -133,14 +133,7 @@ class Wizard(QWidget):
         return True
 
     def _neighbour(self, direction: int) -> str | None:
-        i = STEPS.index(self._current) + direction
-        while 0 <= i < len(STEPS):
-            if self.is_unlocked(STEPS[i]):
-                return STEPS[i]
-            if STEPS[i] != "marker":  # only the optional step may be jumped over
-                return None
-            i += direction
-        return None
+        return neighbour(self._current, direction, self.is_unlocked)
 
     @Slot()
     def next(self) -> bool:

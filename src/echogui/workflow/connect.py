@@ -43,6 +43,13 @@ class DeviceSet:
         """Blocking teardown; run from a worker or at exit."""
         _close(self.robot, self.lidar, self.world)
 
+    def lidar_text(self) -> str:
+        """The LiDAR as Connect found it: port, identity, health."""
+        info, health = self.lidar_info, self.lidar_health
+        return (f"{self.lidar_port} — model {info.model}, firmware {info.firmware}, hardware {info.hardware}, "
+                f"serial {info.serial_hex}; health {health.status_name}"
+                + (f" (error code {health.error_code})" if health.error_code else ""))
+
 
 def _close(robot: Robot | None, lidar: Lidar | None, world: WorldHandle | None) -> None:
     for what, fn in (("robot", robot and robot.disconnect), ("lidar", lidar and lidar.close),

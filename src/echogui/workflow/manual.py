@@ -62,3 +62,27 @@ def manual_pose(points: np.ndarray, picked_m, *, head_axis: str = "+y", anterior
 
 def is_manual(pose: dict | None) -> bool:
     return bool(pose) and pose.get("method") == METHOD
+
+
+def replaced_estimate(estimated: dict | None, current: dict | None) -> dict | None:
+    """The estimate a manual pick replaces: the last estimate's pose, else the current pose when
+    it is an estimate (e.g. a session's, opened offline), else none."""
+    if estimated is None and current is not None and not is_manual(current):
+        return current
+    return estimated
+
+
+def pick_hint(pose: dict | None, picking: bool, has_scan: bool) -> str:
+    """What the manual fallback's box says (HTML), for the current pose."""
+    if picking:
+        return "Click the target on the scan in the 3D view."
+    if is_manual(pose):
+        mm = 1000.0 * np.asarray(pose["probe_point_m"], float)
+        return (f"<b>Manual pose</b>: target picked by hand at ({mm[0]:.1f}, {mm[1]:.1f}, {mm[2]:.1f}) mm, "
+                "saved as method <i>manual</i>.")
+    if pose is not None and not pose.get("converged", True):
+        return ("<span style='color:#e03131'>The estimate did not converge.</span> Pick the target on the scan "
+                "by hand, or reprocess.")
+    if pose is None and has_scan:
+        return "If the estimate fails, pick the target on the scan by hand."
+    return "If you disagree with the estimate, pick the target on the scan by hand."

@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from echogui.core.errors import InputError
 from echogui.core.io import read_json
+from echogui.workflow.manual import is_manual
 
 
 def number(v, digits: int) -> str:
@@ -98,6 +99,17 @@ def pose_rows(pose: dict, T_pre: np.ndarray | None) -> list[tuple[str, str]]:
         rows.append(("template / scale / fitness",
                      f"{pose.get('template')} / {number(pose.get('scale'), 2)} / {number(pose.get('fitness'), 3)}"))
     return rows
+
+
+def pose_html(pose: dict, T_pre: np.ndarray | None) -> str:
+    """`pose_rows` as the Review page's table: a manual target and a pose that did not converge
+    marked in colour."""
+    rows = pose_rows(pose, T_pre)
+    if is_manual(pose):
+        rows.insert(0, ("target", "<span style='color:#e8590c'><b>MANUAL</b>: picked by hand on the scan</span>"))
+    if not pose.get("converged", True):
+        rows[-1] = (rows[-1][0], rows[-1][1] + " — <span style='color:#e03131'>NOT converged</span>")
+    return "<table>" + "".join(f"<tr><td><b>{k}</b>&nbsp;&nbsp;</td><td>{v}</td></tr>" for k, v in rows) + "</table>"
 
 
 def uncertainty_text(pose: dict) -> str:

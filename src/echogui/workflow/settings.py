@@ -47,6 +47,12 @@ class AppSettings:
         self.recent_sessions = [p] + [r for r in self.recent_sessions if r != p]
         del self.recent_sessions[MAX_RECENT:]
 
+    def profile_text(self) -> str:
+        """The device profile as the Connect step names it."""
+        if self.profile == "simulated":
+            return "simulated world" + (f" (subject {self.phantom})" if self.phantom else "")
+        return f"hardware — LiDAR {self.serial_port or 'auto-detect'}, robot {self.robot_host}"
+
     def device_profile(self) -> DeviceProfile:
         # Simulated: the world picks its loopback host; the robot IP only applies to hardware.
         hardware = self.profile == "hardware"
@@ -81,3 +87,31 @@ def acquisition_defaults() -> dict:
     p = AcquisitionParams()
     return {"transfer_speed_mm_s": 1000.0 * p.move_speed_m_s, "transfer_acc_mm_s2": 1000.0 * p.move_acc_m_s2,
             "calibration_revolutions": float(p.revolutions_per_pose)}
+
+
+def stored_settings(stored: dict) -> AppSettings:
+    """AppSettings from what was stored, {field: value} for the fields present (QSettings gives
+    strings from an INI file, or the bool / list it was handed): each value made the field's
+    type; one that cannot be (a hand-edited or older file) is left at its default, and so is an
+    unknown profile, so a bad file never stops the app from starting."""
+    out = AppSettings()
+    for f in dataclasses.fields(AppSettings):
+        if f.name not in stored:
+            continue
+        raw = stored[f.name]
+        default = getattr(out, f.name)
+        try:
+            if isinstance(default, bool):
+                value = raw if isinstance(raw, bool) else str(raw).lower() in ("1", "true", "yes")
+            elif isinstance(default, float):
+                value = float(raw)
+            elif isinstance(default, list):
+                value = [] if raw in (None, "") else ([raw] if isinstance(raw, str) else list(raw))
+            else:
+                value = str(raw)
+        except (TypeError, ValueError):
+            continue
+        setattr(out, f.name, value)
+    if out.profile not in ("simulated", "hardware"):
+        out.profile = "simulated"
+    return out

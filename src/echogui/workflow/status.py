@@ -6,6 +6,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from echogui.devices.interfaces import Lidar, Robot
 from echogui.workflow.child_process import one_line
@@ -104,3 +105,49 @@ def read_robot_pose(robot: Robot) -> RobotPose | None:
 def read_status(lidar: Lidar | None, robot: Robot | None) -> DeviceStatus:
     return DeviceStatus(time.monotonic(), None if lidar is None else read_lidar_status(lidar),
                         None if robot is None else read_robot_status(robot))
+
+
+# ---------------------------------------------------------------------------------------
+# what the status area shows: a level (its colour) and a line per device
+
+GOOD_SAFETY = {"NORMAL", "REDUCED", "1", "2", "SAFETY_MODE_NORMAL", "SAFETY_MODE_REDUCED"}
+
+
+@dataclass(frozen=True)
+class StatusLine:
+    level: str  # "ok", "warn", "bad" or "off" (not connected)
+    text: str
+    tooltip: str | None = None  # the whole fault when the text cuts it (None: leave the tooltip)
+
+
+def short(text, n: int = 48) -> str:
+    """A fault text cut to `n` characters (a status line must never widen the window)."""
+    text = str(text)
+    return text if len(text) <= n else text[: n - 1] + "…"
+
+
+def lidar_line(lidar: LidarStatus | None, health: str | None) -> StatusLine:
+    """`health`: the LiDAR's health read at connect (the snapshot has counters only)."""
+    if lidar is None:
+        return StatusLine("off", "not connected")
+    if not lidar.connected:
+        return StatusLine("bad", short(lidar.error or "lost"), lidar.error)
+    health = health or "?"
+    rate = f"scanning {lidar.samples_per_s / 1000:.1f} kS/s, {lidar.rpm / 60:.1f} Hz" if lidar.scanning else "idle"
+    return StatusLine("ok" if health.lower() == "good" else "warn", f"health {health}, {rate}")
+
+
+def robot_line(robot: RobotStatus | None) -> StatusLine:
+    if robot is None:
+        return StatusLine("off", "not connected")
+    if not robot.connected:
+        return StatusLine("bad", short(robot.error or "lost"), robot.error)
+    level = "ok" if robot.safety_mode.upper() in GOOD_SAFETY else "bad"
+    return StatusLine(level, f"mode {robot.robot_mode}, safety {robot.safety_mode}")
+
+
+def tcp_text(T_B_C: np.ndarray) -> str:
+    """The TCP pose as the operator reads it: position in mm, rotation vector in degrees."""
+    p = 1000.0 * T_B_C[:3, 3]
+    rv = np.rad2deg(Rotation.from_matrix(T_B_C[:3, :3]).as_rotvec())
+    return f"({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) mm  rotvec ({rv[0]:.1f}, {rv[1]:.1f}, {rv[2]:.1f})°"

@@ -59,3 +59,16 @@ def step_states(c: Examination, connected: bool, settings: AppSettings) -> dict[
     put("estimate", has_cloud, has_pose, "needs a raw cloud (Sweeps)", "pose estimated")
     put("review", has_pose, c.moved_to_precontact, "needs an estimated pose", "at the pre-contact pose")
     return out
+
+
+def neighbour(current: str, direction: int, unlocked) -> str | None:
+    """The step Back (direction -1) or Next (+1) goes to from `current`: the nearest one that
+    `unlocked(step)`; only the optional Marker step may be jumped over."""
+    i = STEPS.index(current) + direction
+    while 0 <= i < len(STEPS):
+        if unlocked(STEPS[i]):
+            return STEPS[i]
+        if STEPS[i] != "marker":
+            return None
+        i += direction
+    return None

@@ -38,12 +38,54 @@ class PlannedSweeps:
         return all(ok for ok, _ in self.verdicts)
 
 
+    def summary_lines(self, preview=None) -> list[str]:
+        """Each sweep's length, speed and the gate's verdict; with the `MotionPreview` of the
+        transfers (workflow.preview.preview_sweeps), a refused transfer and the whole plan."""
+        lines = []
+        for i, (path, (ok, reasons)) in enumerate(zip(self.paths, self.verdicts)):
+            a, b = np.asarray(path.T_start)[:3, 3], np.asarray(path.T_end)[:3, 3]
+            length = 1000.0 * np.linalg.norm(b - a)
+            text = "approved" if ok else "REFUSED: " + "; ".join(reasons)
+            lines.append(f"Sweep {i + 1}: {length:.0f} mm at {1000 * path.speed_m_s:.0f} mm/s — {text}")
+        if preview is None:
+            return lines
+        lines += [f"REFUSED: {r}" for r in preview.reasons if r.startswith("the move to")]
+        if preview.motions and preview.approved:
+            lines.append(f"With the transfers: {len(preview.motions)} motions, about {preview.duration_s:.0f} s, "
+                         "all inside the safety envelope (green in the 3D view)")
+        return lines
+
+    def ends(self) -> list[tuple[np.ndarray, np.ndarray, bool]]:
+        """(start, end, approved) of each sweep's probe tip, as the view draws them."""
+        return [(np.asarray(p.T_start)[:3, 3], np.asarray(p.T_end)[:3, 3], ok)
+                for p, (ok, _) in zip(self.paths, self.verdicts)]
+
+
 @dataclass
 class SweepRun:
     cloud: RawCloud
     complete: bool  # False: stopped early, the partial capture was kept
     sweeps: SweepCapture  # as saved in the session
     message: str = ""  # why it stopped early
+
+    @property
+    def n_points(self) -> int:
+        return len(self.cloud.points) if self.cloud is not None else 0
+
+    def outcome_text(self) -> str:
+        """What the operator reads when the sweeps end."""
+        if self.complete:
+            return f"Sweeps complete: {self.n_points:,} points."
+        return (f"Sweeps stopped early: the partial capture was kept and reconstructed ({self.n_points:,} points)."
+                + (f" {self.message}" if self.message else ""))
+
+    @property
+    def fault(self) -> str | None:
+        """Why the sweeps stopped early when it was a fault (LiDAR unplugged, protective stop,
+        robot lost), not the operator's abort; None otherwise."""
+        if self.complete or not self.message or "by the operator" in self.message:
+            return None
+        return self.message
 
 
 @dataclass

@@ -8,7 +8,6 @@ from PySide6.QtCore import Signal, Slot
 from PySide6.QtWidgets import QFormLayout, QHBoxLayout, QMessageBox, QProgressBar, QPushButton
 
 from echogui.devices.interfaces import Robot
-from echogui.devices.lidar.samples import LidarHealth, LidarInfo
 from echogui.gui.workers import Step
 from echogui.workflow.connect import DeviceSet, connect
 from echogui.workflow.status import DeviceStatus
@@ -71,19 +70,14 @@ class ConnectPage(Page):
 
     @Slot()
     def _refresh(self) -> None:
-        s = self.controller.settings
-        if s.profile == "simulated":
-            self.profile_label.setText("simulated world" + (f" (subject {s.phantom})" if s.phantom else ""))
-        else:
-            self.profile_label.setText(f"hardware — LiDAR {s.serial_port or 'auto-detect'}, robot {s.robot_host}")
+        self.profile_label.setText(self.controller.settings.profile_text())
         busy = self.busy
         connected = self.controller.connected
         self.connect_button.setEnabled(not connected and not busy)
         self.disconnect_button.setEnabled(connected and not busy)
         d = self.controller.devices
         if d is not None:
-            self.lidar_label.setText(f"{d.lidar_port} — {_describe_info(d.lidar_info)}; "
-                                     f"health {_describe_health(d.lidar_health)}")
+            self.lidar_label.setText(d.lidar_text())
             self.robot_label.setText(f"{d.robot.host} — connected")
             self.state_label.setText("Connected. Continue with Calibrate.")
         elif not busy:
@@ -186,11 +180,3 @@ def _recover(robot: Robot, ctx) -> None:
 
 def _close(devices: DeviceSet, ctx) -> None:
     devices.close()
-
-
-def _describe_info(info: LidarInfo) -> str:
-    return f"model {info.model}, firmware {info.firmware}, hardware {info.hardware}, serial {info.serial_hex}"
-
-
-def _describe_health(health: LidarHealth) -> str:
-    return health.status_name + (f" (error code {health.error_code})" if health.error_code else "")

@@ -9,7 +9,7 @@ from PySide6.QtWidgets import QGroupBox, QHBoxLayout, QPushButton, QVBoxLayout
 
 from echogui.core.errors import InputError
 from echogui.gui.pages.base import wrapped_label
-from echogui.workflow.manual import is_manual, manual_pose
+from echogui.workflow.manual import is_manual, manual_pose, pick_hint, replaced_estimate
 
 
 class ManualPick(QGroupBox):
@@ -67,9 +67,7 @@ class ManualPick(QGroupBox):
             return
         c = self.controller
         pts = c.surface_points()
-        est = c.estimate_result.pose if c.estimate_result is not None else None
-        if est is None and c.pose is not None and not is_manual(c.pose):
-            est = c.pose
+        est = replaced_estimate(c.estimate_result.pose if c.estimate_result is not None else None, c.pose)
         head, anterior = c.estimate_axes
         try:
             pose = manual_pose(pts, np.asarray(point, float), head_axis=head, anterior_axis=anterior,
@@ -100,16 +98,4 @@ class ManualPick(QGroupBox):
         pose = c.pose
         self.pick_button.setEnabled(c.raw_points is not None)
         self.estimate_button.setEnabled(is_manual(pose) and c.estimate_result is not None)
-        if self.picking:
-            self.info.setText("Click the target on the scan in the 3D view.")
-        elif is_manual(pose):
-            mm = 1000.0 * np.asarray(pose["probe_point_m"], float)
-            self.info.setText(f"<b>Manual pose</b>: target picked by hand at ({mm[0]:.1f}, {mm[1]:.1f}, "
-                              f"{mm[2]:.1f}) mm, saved as method <i>manual</i>.")
-        elif pose is not None and not pose.get("converged", True):
-            self.info.setText("<span style='color:#e03131'>The estimate did not converge.</span> Pick the target "
-                              "on the scan by hand, or reprocess.")
-        elif pose is None and c.raw_points is not None:
-            self.info.setText("If the estimate fails, pick the target on the scan by hand.")
-        else:
-            self.info.setText("If you disagree with the estimate, pick the target on the scan by hand.")
+        self.info.setText(pick_hint(pose, self.picking, c.raw_points is not None))

@@ -6,23 +6,13 @@ import numpy as np
 from PySide6.QtCore import Signal, Slot
 from PySide6.QtWidgets import QHBoxLayout, QMessageBox, QProgressBar, QPushButton
 
-from echogui.drawing.robot import PLAN_VIEW, skeleton
+from echogui.drawing.robot import PLAN_VIEW, plan_view
 from echogui.gui.pages.base import Page, wrapped_label
 from echogui.gui.pages.manual_pick import ManualPick
 from echogui.gui.workers import Step
-from echogui.workflow.manual import is_manual
 from echogui.workflow.move import move_to_pose, precontact_pose
 from echogui.workflow.preview import MotionPreview, preview_move
-from echogui.workflow.report import pose_rows
-
-
-def pose_text(pose: dict, T_pre: np.ndarray | None) -> str:
-    rows = pose_rows(pose, T_pre)
-    if is_manual(pose):
-        rows.insert(0, ("target", "<span style='color:#e8590c'><b>MANUAL</b>: picked by hand on the scan</span>"))
-    if not pose.get("converged", True):
-        rows[-1] = (rows[-1][0], rows[-1][1] + " — <span style='color:#e03131'>NOT converged</span>")
-    return "<table>" + "".join(f"<tr><td><b>{k}</b>&nbsp;&nbsp;</td><td>{v}</td></tr>" for k, v in rows) + "</table>"
+from echogui.workflow.report import pose_html
 
 
 class ReviewPage(Page):
@@ -88,7 +78,7 @@ class ReviewPage(Page):
             self.pose_label.setText("No pose yet.")
         else:
             try:
-                self.pose_label.setText(pose_text(pose, self.target()))
+                self.pose_label.setText(pose_html(pose, self.target()))
             except (KeyError, ValueError) as exc:
                 self.pose_label.setText(f"The pose cannot be shown: {exc}")
         self.move_button.setEnabled(pose is not None and c.connected and not self.busy)
@@ -130,9 +120,8 @@ class ReviewPage(Page):
             self.viewport.show_motion_plan(preview.paths)
             self.viewport.set_visible("plan", True)
             # the whole plan in view: the arm where it starts and where it ends, and the target
-            arm = [skeleton(q) for p in preview.paths if len(p.q_path) for q in (p.q_path[0], p.q_path[-1])]
-            show = np.vstack([*arm, np.asarray(self.controller.pose["probe_point_m"], float)[None]])
-            self.viewport.focus_on(show, radius_m=max(0.4, 0.9 * float(np.ptp(show, axis=0).max())), direction=PLAN_VIEW)
+            show, radius = plan_view(preview.paths, self.controller.pose["probe_point_m"])
+            self.viewport.focus_on(show, radius_m=radius, direction=PLAN_VIEW)
         if not preview.approved:
             why = "; ".join(preview.reasons) or "no path inside the safety envelope"
             self.state_label.setText("The safety gate refuses the path (red in the 3D view).")

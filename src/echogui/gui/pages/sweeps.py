@@ -6,7 +6,7 @@ import numpy as np
 from PySide6.QtCore import Slot
 from PySide6.QtWidgets import QFileDialog, QHBoxLayout, QProgressBar, QPushButton
 
-from echogui.drawing.robot import PLAN_VIEW, skeleton
+from echogui.drawing.robot import PLAN_VIEW, plan_view
 from echogui.gui.workers import Step
 from echogui.workflow.preview import MotionPreview, preview_sweeps
 from echogui.workflow.sweeps import FoundChest, PlannedSweeps, SweepRun, chest_from_session, plan_sweeps, run_sweeps
@@ -154,29 +154,17 @@ class SweepsPage(Page):
     def _on_planned(self, result: tuple[PlannedSweeps, MotionPreview]) -> None:
         plan, preview = result
         self.plan, self.preview = plan, preview
-        lines = []
-        for i, (path, (ok, reasons)) in enumerate(zip(plan.paths, plan.verdicts)):
-            a, b = np.asarray(path.T_start)[:3, 3], np.asarray(path.T_end)[:3, 3]
-            length = 1000.0 * np.linalg.norm(b - a)
-            text = "approved" if ok else "REFUSED: " + "; ".join(reasons)
-            lines.append(f"Sweep {i + 1}: {length:.0f} mm at {1000 * path.speed_m_s:.0f} mm/s — {text}")
-        lines += [f"REFUSED: {r}" for r in preview.reasons if r.startswith("the move to")]
-        if preview.motions and preview.approved:
-            lines.append(f"With the transfers: {len(preview.motions)} motions, about {preview.duration_s:.0f} s, "
-                         "all inside the safety envelope (green in the 3D view)")
-        self.verdict.setText("<br>".join(lines))
+        self.verdict.setText("<br>".join(plan.summary_lines(preview)))
         if self.viewport is not None:
-            ends = [(np.asarray(p.T_start)[:3, 3], np.asarray(p.T_end)[:3, 3], ok)
-                    for p, (ok, _) in zip(plan.paths, plan.verdicts)]
+            ends = plan.ends()
             self.viewport.show_paths(ends)
             # the arm's swept envelope over each transfer and sweep, coloured by the gate's verdict
             self.viewport.show_motion_plan(preview.paths)
-            # the chest under the paths (where the live points will appear) and the arm over them
-            pts = np.vstack([np.vstack([a, b]) for a, b, _ in ends])
-            arm = [skeleton(q) for p in preview.paths for q in (p.q_path[0], p.q_path[-1])]
-            show = np.vstack([pts, pts - [0.0, 0.0, 0.15], *arm])
+            # the chest under the paths (where the live points will appear) and the arm over them,
             # from the patient's right, so the arm is seen beyond the chest, not in front of it
-            self.viewport.focus_on(show, radius_m=max(0.4, 0.9 * float(np.ptp(show, axis=0).max())), direction=PLAN_VIEW)
+            pts = np.vstack([np.vstack([a, b]) for a, b, _ in ends])
+            show, radius = plan_view(preview.paths, pts, pts - [0.0, 0.0, 0.15])
+            self.viewport.focus_on(show, radius_m=radius, direction=PLAN_VIEW)
         self._refresh()
 
     @Slot(str)
@@ -243,20 +231,13 @@ class SweepsPage(Page):
         c = self.controller
         c.set_sweeps(run.sweeps, run.complete)
         c.set_raw_cloud(run.cloud)
-        n = len(run.cloud.points) if run.cloud is not None else 0
-        if run.complete:
-            self.progress_label.setText(f"Sweeps complete: {n:,} points.")
-        else:
-            text = (f"Sweeps stopped early: the partial capture was kept and reconstructed ({n:,} points)."
-                    + (f" {run.message}" if run.message else ""))
-            self.progress_label.setText(text)
-            if run.message and "by the operator" not in run.message:
-                # a fault (LiDAR unplugged, protective stop, robot lost), not the operator's abort
-                self.controller.set_failed("sweeps", run.message)
-                self.controller.error.emit("Sweeps stopped early", f"{run.message}. The {n:,} points "
-                                           "captured so far are kept; fix the cause and repeat the sweeps.")
-            else:
-                self.controller.message.emit("Sweeps stopped: the partial capture was kept")
+        self.progress_label.setText(run.outcome_text())
+        if run.fault is not None:
+            c.set_failed("sweeps", run.fault)
+            c.error.emit("Sweeps stopped early", f"{run.fault}. The {run.n_points:,} points "
+                         "captured so far are kept; fix the cause and repeat the sweeps.")
+        elif not run.complete:
+            c.message.emit("Sweeps stopped: the partial capture was kept")
         self._refresh()
 
     @Slot(str)
