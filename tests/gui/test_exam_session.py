@@ -83,5 +83,6 @@ def test_exam_on_the_simulated_world_writes_a_session_the_app_opens(window, qtbo
 
     (t1, p1), (t2, _p2) = pages(pdf)
     assert "echogui exam (headless), simulated devices" in t1 and "converged" in t1
-    assert "at the pre-contact pose" in t2 and "step: calibrate" in t2 and "step: sweeps" in t2
+    assert ("at the pre-contact pose" in t2) is converged  # the arm moves only to a converged pose
+    assert "step: calibrate" in t2 and "step: sweeps" in t2
     assert near_colour(region(p1, 0.05, 0.95, 0.45, 0.95), "#5c7cfa", 45).sum() > 500  # the scan, rendered

@@ -446,6 +446,7 @@ def test_a_widened_patient_reaches_the_precontact_pose(window, qtbot, tmp_path):
     target_T = rv.target()
     assert devices_envelope_ok(c, target_T)
     rv.move_button.click()
+    qtbot.waitUntil(lambda: rv.confirm_box is not None or "review" in c.failures, timeout=60_000)  # planned first
     rv.confirm_button.click()
     qtbot.waitUntil(lambda: c.moved_to_precontact or "review" in c.failures, timeout=180_000)
     assert c.moved_to_precontact, c.failures
