@@ -382,14 +382,10 @@ def encode_nodes(angle_deg, range_m, quality, start_flag) -> bytes:
     return out.tobytes()
 
 
-@dataclass
-class Nodes:
-    """Decoded standard nodes. `offset` is each node's first byte in the stream (absolute)."""
-    angle_q6: np.ndarray  # uint16
-    dist_q2: np.ndarray  # uint16
-    quality: np.ndarray  # uint8, 0..63
-    start_flag: np.ndarray  # bool
-    offset: np.ndarray  # int64
+class _Q6Angles:
+    """What every decoded sample set shares: its length and its angles (`angle_q6`, 1/64 deg)."""
+
+    angle_q6: np.ndarray
 
     def __len__(self) -> int:
         return self.angle_q6.shape[0]
@@ -397,6 +393,16 @@ class Nodes:
     @property
     def angle_deg(self) -> np.ndarray:
         return self.angle_q6 * (1.0 / 64.0)
+
+
+@dataclass
+class Nodes(_Q6Angles):
+    """Decoded standard nodes. `offset` is each node's first byte in the stream (absolute)."""
+    angle_q6: np.ndarray  # uint16
+    dist_q2: np.ndarray  # uint16
+    quality: np.ndarray  # uint8, 0..63
+    start_flag: np.ndarray  # bool
+    offset: np.ndarray  # int64
 
     @property
     def range_m(self) -> np.ndarray:
@@ -689,20 +695,13 @@ def encode_capsules(start_angle_deg, range_m, new_scan=False) -> bytes:
 
 
 @dataclass
-class DenseSamples:
+class DenseSamples(_Q6Angles):
     """Samples decoded from capsules. `capsule_offset`: stream offset of each source capsule
     (one per 40 samples, in order)."""
     angle_q6: np.ndarray  # int32, [0, 23040)
     dist_mm: np.ndarray  # uint16, 0 = no return
     start_flag: np.ndarray  # bool: first sample of a revolution (the angle wrapped)
     capsule_offset: np.ndarray  # int64
-
-    def __len__(self) -> int:
-        return self.angle_q6.shape[0]
-
-    @property
-    def angle_deg(self) -> np.ndarray:
-        return self.angle_q6 * (1.0 / 64.0)
 
     @property
     def range_m(self) -> np.ndarray:
