@@ -376,12 +376,7 @@ class URRobot(URStateReader):
         except RobotError as exc:
             raise ProtectiveStop(f"robot {self.host}: unlock refused: {exc}") from None
         self._wait_for(lambda s: not s.protective_stopped, timeout_s, "protective stop to clear")
-        with self._lock:
-            self._fault = None
-        self._motion = None
-        self._call("reuploadScript", timeout_s=timeout_s + 5.0)
-        self._wait_for_script(timeout_s)
-        self._arm_watchdog()
+        self._restart_script(timeout_s)
 
     def recover_emergency_stop(self, timeout_s: float = 10.0) -> None:
         """After the e-stop button is released: power on, brake release, re-upload the script."""
@@ -391,6 +386,11 @@ class URRobot(URStateReader):
         self._call("powerOn", target="dashboard")
         self._call("brakeRelease", target="dashboard")
         self._wait_for(lambda s: s.robot_mode == 7, timeout_s, "robot to be RUNNING")
+        self._restart_script(timeout_s)
+
+    def _restart_script(self, timeout_s: float) -> None:
+        """After a stop has cleared: the fault forgotten, the control script uploaded again and
+        running, its watchdog armed."""
         with self._lock:
             self._fault = None
         self._motion = None
