@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from echogui.core import planning
+from echogui.core import calibration_planning, planning
 from echogui.core.geometry import SECTOR_DEG, make_T, transform_points
 from echogui.core.io import save_npz_atomic, write_cloud_ply, write_json_atomic
 from echogui.core.sweep_capture import SweepCapture
@@ -53,7 +53,7 @@ class SimOptions:
     # side table larger than the board, so the table top and the floor share the sector.
     # 0: the board lies flat on a table smaller than it (nothing else in the sector).
     board_lean_deg: float = 0.0
-    # "planned": core.planning.calibration_poses (the whole sector on the board); "taught":
+    # "planned": core.calibration_planning.calibration_poses (the whole sector on the board); "taught":
     # poses as an operator teaches them by hand (see `taught_calibration_poses`).
     pose_design: str = "planned"
     n_poses: int = 20
@@ -256,8 +256,9 @@ def simulate_calibration(opts: SimOptions = SimOptions()) -> tuple[dict, dict]:
         poses = taught_calibration_poses(scene, board, opts.T_C_L_true, n=opts.n_poses, seed=opts.seed,
                                          board_size_m=opts.layout.board_size_m)
     elif opts.pose_design == "planned":
-        poses = planning.calibration_poses(opts.layout.board_T_B, n=opts.n_poses, standoff_m=opts.standoff_m,
-                                           seed=opts.seed, board_size_m=opts.layout.board_size_m)
+        poses = calibration_planning.calibration_poses(opts.layout.board_T_B, n=opts.n_poses,
+                                                       standoff_m=opts.standoff_m, seed=opts.seed,
+                                                       board_size_m=opts.layout.board_size_m)
     else:
         raise ValueError(f"unknown pose design {opts.pose_design!r}")
     record_s = opts.revolutions / opts.model.rotation_hz
