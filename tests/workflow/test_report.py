@@ -69,3 +69,21 @@ def test_the_surface_line_says_how_far_the_returns_moved():
     assert surface_text(st) == ("Denoised surface: 1,234 returns moved onto the fitted skin, by 2.1 mm median "
                                 "(local noise 2.8 mm); 17 off the surface dropped")
     assert surface_text(Stage("body", np.zeros((1, 3)), 1, 0.0)) == ""
+
+
+def test_the_calibration_report_in_words(tmp_path):
+    from echogui.core.calibration import CalibrationParams, calibrate, save_calibration, synth
+    from echogui.workflow.report import calibration_report_lines, degeneracy_findings, stored_rms_text
+
+    poses = synth.plan_lidar_poses(synth.Board(), 12, seed=3)
+    res = calibrate(synth.simulate_capture(synth.default_mount_T_C_L(), lidar_poses_B=poses, seed=5),
+                    CalibrationParams())
+    lines = calibration_report_lines(res)
+    assert lines[0].startswith("<b>Overall RMS") and f"{res.n_poses_used} poses" in lines[0]
+    assert lines[1].startswith("σ translation") and lines[-1].startswith("Pose diversity: ")
+    assert degeneracy_findings({"ok": False, "advice": "tilt more"}) == ["tilt more"]
+    assert degeneracy_findings({"findings": ["a", "b"]}) == ["a", "b"] and degeneracy_findings({}) == []
+    save_calibration(tmp_path / "c.json", res)
+    assert stored_rms_text(tmp_path / "c.json") == f"residual {1000 * res.overall_rms_m:.2f} mm RMS"
+    (tmp_path / "bad.json").write_text("{")
+    assert stored_rms_text(tmp_path / "bad.json") == "unreadable"

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from echogui.core.calibration import load_calibration
 from echogui.core.errors import InputError
 from echogui.core.io import read_json
 from echogui.workflow.manual import is_manual
@@ -153,3 +154,42 @@ def surface_text(stage) -> str:
     if "median_sigma_m" in info:
         text += f" (local noise {number(1000 * info['median_sigma_m'], 1)} mm)"
     return text + f"; {int(info.get('dropped', 0)):,} off the surface dropped"
+
+
+def calibration_report_lines(result, diversity=None) -> list[str]:
+    """The Calibrate page's report of a `CalibrationResult` (HTML lines): overall and per-pose
+    RMS, σ, the outlier poses, the clutter set aside, what the pose-diversity checks found."""
+    st = np.asarray(result.sigma_translation_m, float) * 1000.0
+    sr = np.asarray(result.sigma_rotation_deg, float)
+    rms = np.asarray(result.per_pose_rms_m, float) * 1000.0
+    findings = degeneracy_findings(result.degeneracy) + (list(diversity.findings) if diversity is not None else [])
+    outliers = list(result.outlier_poses)
+    lines = [
+        f"<b>Overall RMS {1000.0 * result.overall_rms_m:.2f} mm</b> — per pose mean {rms.mean():.2f} mm "
+        f"(range {rms.min():.2f}–{rms.max():.2f} mm), {result.n_poses_used} poses, {result.n_inliers} inliers",
+        f"σ translation: {st[0]:.2f}, {st[1]:.2f}, {st[2]:.2f} mm &nbsp; "
+        f"σ rotation: {sr[0]:.3f}, {sr[1]:.3f}, {sr[2]:.3f}°",
+    ]
+    if outliers:
+        lines.append(f"Outlier poses left out: {', '.join(str(i + 1) for i in outliers)}")
+    clutter = clutter_text(result.clutter_poses(), len(result.per_pose_rms_m))
+    if clutter:
+        lines.append(clutter)
+    lines.append("Pose diversity: " + ("; ".join(findings) if findings else "no degeneracy found"))
+    return lines
+
+
+def degeneracy_findings(degeneracy: dict) -> list[str]:
+    """What the pose-diversity check of a calibration found (CALIBRATION.json's `degeneracy`)."""
+    found = [str(x) for x in degeneracy.get("findings", [])]
+    if not found and degeneracy.get("ok") is False:
+        found = [str(degeneracy.get("advice", "degenerate"))]
+    return found
+
+
+def stored_rms_text(path) -> str:
+    """The residual of the CALIBRATION.json at `path`, for the reuse line ('unreadable' if it is not)."""
+    try:
+        return f"residual {1000 * load_calibration(path).overall_rms_m:.2f} mm RMS"
+    except Exception:  # an unreadable file is reported when it is used
+        return "unreadable"

@@ -14,7 +14,7 @@ from echogui.core.planning import DEFAULT_LAYOUT
 from echogui.gui.workers import Step
 from echogui.workflow.calibrate import (CalibrationRun, CheckRun, board_points_B, calibrate, check_stored,
                                        set_aside_points_B)
-from echogui.workflow.report import calibration_age_text, clutter_text
+from echogui.workflow.report import calibration_age_text, calibration_report_lines, stored_rms_text
 from echogui.gui.pages.base import Page, wrapped_label
 from echogui.gui.plots import CalibrationPlots
 
@@ -93,7 +93,7 @@ class CalibratePage(Page):
         self.check_button.setEnabled(ok_last and c.connected and self.board_placed.isChecked() and not busy)
         if ok_last:
             self.last_label.setText(f"Last valid calibration: {last} ({calibration_age_text(last)}, "
-                                    f"{_stored_rms_text(last)})")
+                                    f"{stored_rms_text(last)})")
         else:
             self.last_label.setText("No previous calibration to reuse.")
         if c.calibration is not None and self.pending is None:
@@ -135,24 +135,7 @@ class CalibratePage(Page):
 
     def show_report(self, result: CalibrationResult, diversity: DiversityReport | None = None) -> None:
         self.plots.show_result(result.per_pose_rms_m, result.residuals_m, result.overall_rms_m, result.outlier_poses)
-        st = np.asarray(result.sigma_translation_m, float) * 1000.0
-        sr = np.asarray(result.sigma_rotation_deg, float)
-        rms = np.asarray(result.per_pose_rms_m, float) * 1000.0
-        findings = _findings(result.degeneracy) + (list(diversity.findings) if diversity is not None else [])
-        outliers = list(result.outlier_poses)
-        lines = [
-            f"<b>Overall RMS {1000.0 * result.overall_rms_m:.2f} mm</b> — per pose mean {rms.mean():.2f} mm "
-            f"(range {rms.min():.2f}–{rms.max():.2f} mm), {result.n_poses_used} poses, {result.n_inliers} inliers",
-            f"σ translation: {st[0]:.2f}, {st[1]:.2f}, {st[2]:.2f} mm &nbsp; "
-            f"σ rotation: {sr[0]:.3f}, {sr[1]:.3f}, {sr[2]:.3f}°",
-        ]
-        if outliers:
-            lines.append(f"Outlier poses left out: {', '.join(str(i + 1) for i in outliers)}")
-        clutter = clutter_text(result.clutter_poses(), len(result.per_pose_rms_m))
-        if clutter:
-            lines.append(clutter)
-        lines.append("Pose diversity: " + ("; ".join(findings) if findings else "no degeneracy found"))
-        self.report.setText("<br>".join(lines))
+        self.report.setText("<br>".join(calibration_report_lines(result, diversity)))
 
     @Slot()
     def start(self) -> None:
@@ -311,17 +294,3 @@ class CalibratePage(Page):
         self.controller.message.emit("Reusing the last calibration")
         self._refresh()
 
-
-def _stored_rms_text(path: str) -> str:
-    try:
-        return f"residual {1000 * load_calibration(path).overall_rms_m:.2f} mm RMS"
-    except Exception:  # an unreadable file is reported when it is used
-        return "unreadable"
-
-
-def _findings(degeneracy: dict) -> list[str]:
-    """What the pose-diversity check of a calibration found (CALIBRATION.json's `degeneracy`)."""
-    found = [str(x) for x in degeneracy.get("findings", [])]
-    if not found and degeneracy.get("ok") is False:
-        found = [str(degeneracy.get("advice", "degenerate"))]
-    return found
