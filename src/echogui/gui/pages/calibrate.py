@@ -144,24 +144,34 @@ class CalibratePage(Page):
             return
         self.start_clear_of_the_body("the calibration", self._start)
 
-    def _start(self, retreat: bool) -> None:
+    def _session_for(self, what: str):
+        """The session a capture goes into, the page reset for it; None (said) if there is none."""
         c = self.controller
         if not c.connected or self.busy:
-            return
+            return None
         try:
             session = c.ensure_session()
         except Exception as exc:
-            c.error.emit("Cannot start calibration", str(exc))
-            return
+            c.error.emit(f"Cannot start {what}", str(exc))
+            return None
         c.set_failed("calibrate", None)
         self.pending = None
-        self.plots.clear()
-        self.report.setText("")
         self.progress.setValue(0)
         self.progress.show()
-        self._runner.start(Step(calibrate, c.devices, session, params=c.settings.acquisition_params(),
-                                T_B_C_now=None if retreat else c.last_tcp, retreat=retreat,
-                                surface_points=c.surface_points(), stop=c.new_stop_event()))
+        return session
+
+    def _motion_args(self, retreat: bool) -> dict:
+        c = self.controller
+        return dict(params=c.settings.acquisition_params(), T_B_C_now=None if retreat else c.last_tcp,
+                    retreat=retreat, surface_points=c.surface_points(), stop=c.new_stop_event())
+
+    def _start(self, retreat: bool) -> None:
+        session = self._session_for("calibration")
+        if session is None:
+            return
+        self.plots.clear()
+        self.report.setText("")
+        self._runner.start(Step(calibrate, self.controller.devices, session, **self._motion_args(retreat)))
         self._refresh()
 
     @Slot()
@@ -225,23 +235,12 @@ class CalibratePage(Page):
         self.start_clear_of_the_body("the calibration check", self._start_check)
 
     def _start_check(self, retreat: bool) -> None:
-        c = self.controller
-        if not c.connected or self.busy:
+        session = self._session_for("the calibration check")
+        if session is None:
             return
-        try:
-            session = c.ensure_session()
-        except Exception as exc:
-            c.error.emit("Cannot start the calibration check", str(exc))
-            return
-        c.set_failed("calibrate", None)
-        self.pending = None
         self.check_label.setText("")
-        self.progress.setValue(0)
-        self.progress.show()
-        self._check_runner.start(Step(check_stored, c.devices, session, self._stored,
-                                      params=c.settings.acquisition_params(),
-                                      T_B_C_now=None if retreat else c.last_tcp, retreat=retreat,
-                                      surface_points=c.surface_points(), stop=c.new_stop_event()))
+        self._check_runner.start(Step(check_stored, self.controller.devices, session, self._stored,
+                                      **self._motion_args(retreat)))
         self._refresh()
 
     @Slot(object)
