@@ -92,8 +92,10 @@ def test_lowering_the_batch_takes_effect_at_once(sim, monkeypatch):
     s = RTDEStateStream(sim.host, on_samples=_collect(blocks), batch=200, stale_after_s=5.0)
     s.connect(5.0)
     try:
-        _wait(lambda: blocks)
-        assert len(blocks[0][0]) >= 150  # one wake for the whole batch (fewer if the simulator skipped ticks)
+        # one wake for the whole batch (fewer if the simulator skipped ticks); the connection's
+        # first read may hand over a short block of what had already arrived (seen under load)
+        _wait(lambda: sum(len(b) for b, _ in blocks) >= 150)
+        assert max(len(b) for b, _ in blocks) >= 150, [len(b) for b, _ in blocks]
         time.sleep(0.05)  # now well inside the next 200-package wait
         n0 = len(blocks)
         t_set = time.monotonic()
