@@ -46,16 +46,11 @@ from pathlib import Path
 
 import numpy as np
 
+from echogui.core.evaluation import tangential_error
 from echogui.core.registration.ours import placement_uncertainty
 from echogui.core.registration.params import OursParams
 
 BOUNDS_MM = (9, 10, 11, 12, 13, 14, 15, 16, 18)  # with the bound in use added
-
-
-def along_skin(a, b, normal) -> float:
-    n = np.asarray(normal, float) / np.linalg.norm(normal)
-    d = np.asarray(a, float) - np.asarray(b, float)
-    return float(np.linalg.norm(d - (d @ n) * n))
 
 
 def predicted(rec: dict, op: OursParams) -> float:
@@ -70,7 +65,7 @@ def predicted(rec: dict, op: OursParams) -> float:
     axis = ev.get("skin_normal_B", ev["normal_B"])
     u, _ = placement_uncertainty(np.asarray(ev["point_B"]), np.asarray(ev["fit_points_B"][0]), ev["scores_m"][0],
                                  alts, np.asarray(axis), op)
-    return float(np.hypot(u, along_skin(ev["probe_point_B"], ev["point_B"], ev["normal_B"])))
+    return float(np.hypot(u, tangential_error(ev["probe_point_B"], ev["normal_B"], ev["point_B"])))
 
 
 def report(records: list[dict], op: OursParams = OursParams(), plot: Path | None = None, title: str = "") -> dict:

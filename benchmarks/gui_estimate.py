@@ -18,7 +18,6 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -29,13 +28,9 @@ import numpy as np
 TARGET_S = 1.0
 
 
-def reexec_under_xvfb() -> None:
-    if os.environ.get("DISPLAY") or os.environ.get("ECHOGUI_BENCH_XVFB"):
-        return
-    env = dict(os.environ, ECHOGUI_BENCH_XVFB="1")
-    env.pop("QT_QPA_PLATFORM", None)
-    sys.exit(subprocess.call(["xvfb-run", "-a", "-s", "-screen 0 1920x1080x24 -noreset", sys.executable,
-                              *sys.argv], env=env))
+# the one re-exec under a virtual screen (tools/screenshots.py)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+from screenshots import reexec_under_xvfb  # noqa: E402
 
 
 def simulated_session(parent: Path, phantom: str):

@@ -26,7 +26,6 @@ import argparse
 import json
 import os
 import shutil
-import subprocess
 import sys
 import tempfile
 import threading
@@ -39,13 +38,9 @@ TARGET_P99_MS = 20.0
 TARGET_ARM_HZ = 10.0
 
 
-def reexec_under_xvfb() -> None:
-    if os.environ.get("DISPLAY") or os.environ.get("ECHOGUI_BENCH_XVFB"):
-        return
-    env = dict(os.environ, ECHOGUI_BENCH_XVFB="1")
-    env.pop("QT_QPA_PLATFORM", None)
-    sys.exit(subprocess.call(["xvfb-run", "-a", "-s", "-screen 0 1920x1080x24 -noreset", sys.executable,
-                              *sys.argv], env=env))
+# the one re-exec under a virtual screen (tools/screenshots.py), with the offline session
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+from screenshots import offline_session, reexec_under_xvfb  # noqa: E402
 
 
 def drive_arm(devices, stop: threading.Event, speed_rad_s: float = 0.6) -> int:
@@ -85,8 +80,6 @@ def main(argv=None) -> int:
 
     QSettings.setPath(QSettings.IniFormat, QSettings.UserScope, str(tmp / "settings"))
     app = QApplication.instance() or QApplication(sys.argv[:1])
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-    from screenshots import offline_session
 
     from echogui.gui.main_window import MainWindow
     from echogui.gui.settings import load_settings

@@ -17,6 +17,7 @@ from typing import Callable
 import numpy as np
 
 from echogui.core.errors import InputError
+from echogui.core.evaluation_trials import tangential_error
 from echogui.core.geometry import parse_axis
 from echogui.core.preprocessing import PreprocessParams, PreprocessResult, preprocess
 from echogui.core.probe_pose import ProbePose, ProbePoseParams, probe_pose
@@ -75,9 +76,7 @@ def pose_confidence(reg: RegistrationResult, probe: ProbePose, bound_m: float):
     found); converged then asks the same bound of the total as the method asked of its own."""
     if not np.isfinite(reg.uncertainty_m):
         return None, bool(reg.converged), reg.reason
-    n = probe.normal / np.linalg.norm(probe.normal)
-    d = np.asarray(probe.point_m, float) - np.asarray(reg.template_point_B, float)
-    snap = float(np.linalg.norm(d - (d @ n) * n))
+    snap = float(tangential_error(probe.point_m, probe.normal, reg.template_point_B))
     total = float(np.hypot(reg.uncertainty_m, snap))
     bound = bound_m
     if reg.converged and total > bound:

@@ -24,6 +24,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from echogui.core import shape_model as sm
+from echogui.core.evaluation_trials import tangential_error
 from echogui.core.registration import toolbox as tb
 from echogui.core.registration.context import ScanContext
 from echogui.core.registration.params import RegistrationParams
@@ -49,32 +50,6 @@ def _pose(frame, vc: float, height_m: float, lateral: float = 0.0) -> np.ndarray
     T[:3, 3] = (frame.left * (frame.lateral_at(vc) + lateral * s) + frame.head * vc
                 + frame.anterior * (frame.bed_offset_m + height_m))
     return T
-
-
-class _Footprint:
-    """The model chest's outline seen along its anterior axis ({P} x, y; 1 cm cells, eroded by
-    one), so that the score is two-sided: scan points inside the outline must lie on the
-    model too (or in front of it: occluders), or a chest model slides along the trunk onto
-    the neck or the abdomen at no cost."""
-
-    def __init__(self, xy, cell=0.01):
-        self.cell = cell
-        self.lo = xy.min(axis=0) - cell
-        ij = np.floor((xy - self.lo) / cell).astype(int)
-        occ = np.zeros(tuple(ij.max(axis=0) + 2), bool)
-        occ[ij[:, 0], ij[:, 1]] = True
-        er = occ.copy()
-        er[1:, :] &= occ[:-1, :]
-        er[:-1, :] &= occ[1:, :]
-        er[:, 1:] &= occ[:, :-1]
-        er[:, :-1] &= occ[:, 1:]
-        self.occ = er
-
-    def inside(self, xy):
-        ij = np.floor((xy - self.lo) / self.cell).astype(int)
-        ok = np.all((ij >= 0) & (ij < np.array(self.occ.shape)), axis=1)
-        ok[ok] = self.occ[ij[ok, 0], ij[ok, 1]]
-        return ok
 
 
 def _score(Y, T, footprint, pts, nrm, tree, cap, occlusion_m) -> float:
@@ -126,7 +101,11 @@ def register_ours(template, cands, ctx: ScanContext, params: RegistrationParams)
         return _failed(ctx, f"no trunk found on the scan: {exc}", attempts)
     tm["torso_s"] = time.perf_counter() - t_start
     model = sm.chest_model(sp, exclude=params.excluded(), sexes=sexes_for(template))
-    footprint = _Footprint(model.mean[:, :2])
+    # the model chest's outline seen along its anterior axis ({P} x, y; 1 cm cells, one empty
+    # around), so that the score is two-sided: scan points inside it must lie on the model
+    # too (or in front of it: occluders), or a chest model slides along the trunk onto the
+    # neck or the abdomen at no cost
+    footprint = tb.OutlineGrid(model.mean[:, :2], 0.01, margin=1)
     # 2. starts along the trunk, coarse rigid fits of the mean shape
     t0 = time.perf_counter()
     coarse_pts, coarse_nrm = ctx.coarse_surface(op.coarse_voxel_m)
@@ -244,17 +223,10 @@ def placement_uncertainty(point, located_point, best_score, alternatives, normal
     found, however good either fit is: that is the failure the fit's own statistics cannot
     see (its Gauss-Newton covariance was 1.1-1.4 mm on every tune trial, right or 10 cm off)."""
     n = normal / np.linalg.norm(normal)
-
-    def along_skin(x):
-        d = np.asarray(x, float) - point
-        return float(np.linalg.norm(d - (d @ n) * n))
-
-    shift = along_skin(located_point)
-    w, d2 = [], []
-    for s, p in alternatives:
-        w.append(np.exp(-max(s - best_score, 0.0) / op.score_temperature_m))
-        d2.append(along_skin(p) ** 2)
-    w, d2 = np.asarray(w), np.asarray(d2)
+    shift = float(tangential_error(point, n, located_point))
+    w = np.array([np.exp(-max(s - best_score, 0.0) / op.score_temperature_m) for s, _ in alternatives])
+    d2 = (np.atleast_1d(tangential_error(point, n, np.array([p for _, p in alternatives]))) ** 2
+          if alternatives else np.zeros(0))
     spread = float(np.sqrt(np.sum(w * d2) / (1.0 + np.sum(w)))) if len(w) else 0.0
     total = float(np.sqrt(op.floor_m ** 2 + shift ** 2 + spread ** 2))
     parts = {"floor": op.floor_m, "shape shift": shift, "other placements": spread}

@@ -116,18 +116,16 @@ def truncated_cost(points_B, tree: cKDTree, cap):
     return float(np.mean(np.minimum(d, cap) ** 2))
 
 
-class Footprint:
-    """A crop's outline seen along its anterior axis (a 2D occupancy grid, eroded by one
-    cell), used to make the fit score two-sided: scan points that fall inside the outline
-    must lie on the crop too. Crop -> scan alone lets a chest template slide onto the
-    abdomen or a smaller breast sit under a larger one at no cost."""
+class OutlineGrid:
+    """Where points lie, seen from above: the 2D cells of `cell` m that hold a point of `xy`,
+    eroded by one cell (the outline's interior, no ragged rim), with `margin` empty cells
+    around; `inside(xy)` asks it of other points."""
 
-    def __init__(self, t_pts, cell):
+    def __init__(self, xy, cell, margin: int = 0):
         self.cell = cell
-        self.lo = t_pts[:, :2].min(axis=0)
-        ij = np.floor((t_pts[:, :2] - self.lo) / cell).astype(int)
-        self.shape = tuple(ij.max(axis=0) + 1)
-        occ = np.zeros(self.shape, bool)
+        self.lo = xy.min(axis=0) - margin * cell
+        ij = np.floor((xy - self.lo) / cell).astype(int)
+        occ = np.zeros(tuple(ij.max(axis=0) + 1 + margin), bool)
         occ[ij[:, 0], ij[:, 1]] = True
         er = occ.copy()
         er[1:, :] &= occ[:-1, :]
@@ -135,6 +133,22 @@ class Footprint:
         er[:, 1:] &= occ[:, :-1]
         er[:, :-1] &= occ[:, 1:]
         self.occ = er
+
+    def inside(self, xy) -> np.ndarray:
+        ij = np.floor((xy - self.lo) / self.cell).astype(int)
+        ok = np.all((ij >= 0) & (ij < np.array(self.occ.shape)), axis=1)
+        ok[ok] = self.occ[ij[ok, 0], ij[ok, 1]]
+        return ok
+
+
+class Footprint:
+    """A crop's outline seen along its anterior axis (an `OutlineGrid`), used to make the fit
+    score two-sided: scan points that fall inside the outline must lie on the crop too.
+    Crop -> scan alone lets a chest template slide onto the abdomen or a smaller breast sit
+    under a larger one at no cost."""
+
+    def __init__(self, t_pts, cell):
+        self.grid = OutlineGrid(t_pts[:, :2], cell)
         self.tree = cKDTree(t_pts)
 
     def cost(self, T, scan_pts, cap):
@@ -142,9 +156,7 @@ class Footprint:
         s = similarity_scale(T)
         R = T[:3, :3] / s
         q = (scan_pts - T[:3, 3]) @ R / s  # into the crop frame (unscaled)
-        ij = np.floor((q[:, :2] - self.lo) / self.cell).astype(int)
-        ok = np.all((ij >= 0) & (ij < np.array(self.shape)), axis=1)
-        ok[ok] = self.occ[ij[ok, 0], ij[ok, 1]]
+        ok = self.grid.inside(q[:, :2])
         if ok.sum() < 10:
             return cap ** 2
         d = self.tree.query(q[ok], distance_upper_bound=cap / s)[0] * s
