@@ -83,6 +83,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import sys
 import time
@@ -98,7 +99,9 @@ from echogui.core.preprocessing import PreprocessParams, preprocess
 from echogui.core.probe_pose import ProbePoseParams, probe_pose
 from echogui.core.reconstruction import reconstruct
 from echogui.core.registration import RegistrationParams, register
+from echogui.core.registration.params import OursParams
 from echogui.devices.sim.capture import SimOptions, simulate_sweeps
+from echogui.devices.sim.population import FAMILIES
 
 COLS = ("subject", "trial", "probe_x_m", "probe_y_m", "probe_z_m", "normal_x", "normal_y", "normal_z",
         "marker_x_m", "marker_y_m", "marker_z_m")
@@ -137,7 +140,8 @@ def run_trials(phantoms, n_trials, methods, templates, trial_set=0, pre_params=P
                 # never the subject's own body (the templates come from the *_average bodies,
                 # never tested)
                 rp = RegistrationParams(method=m, atlas_exclude=(name,) if m in ("ours", "multiatlas", "atlas") else ())
-                reg = register(pre.points, pre.normals, "auto", rp, templates=templates)
+                # the bed plane preprocessing found, as `echogui estimate` passes it (core.estimate)
+                reg = register(pre.points, pre.normals, "auto", rp, templates=templates, bed_plane=pre.bed_plane)
                 pp = probe_pose(pre.points, reg.template_point_B)
                 t_reg = time.perf_counter() - t0
                 e = float(tangential_error(pp.point_m, pp.normal, gt))
@@ -254,7 +258,8 @@ def surface_table(names, templates, n_per_phantom=5, sensor="doc"):
                     m.update(_definitions(pre.points, in_region, V, ph.faces, truth))
                     nb = pre.points[np.argsort(np.linalg.norm(pre.points - pmi, axis=1))[:30]]
                     reg = register(pre.points, pre.normals, "auto",
-                                   RegistrationParams(method="ours", atlas_exclude=(name,)), templates=templates)
+                                   RegistrationParams(method="ours", atlas_exclude=(name,)), templates=templates,
+                                   bed_plane=pre.bed_plane)
                     probe = probe_pose(pre.points, reg.template_point_B)
                     probe_k30 = probe_pose(pre.points, reg.template_point_B, params=PREVIOUS_PROBE)
                     al = surface_metrics(pre.points, np.asarray(truth["surface_points_B"]))
@@ -328,6 +333,19 @@ def run_surface(phantoms, templates, args):
     return surf
 
 
+def _ours_params(items: list[str]) -> OursParams:
+    """OursParams with FIELD=VALUE overrides (floats, ints or tuples of floats as the field is)."""
+    fields = {f.name: f for f in dataclasses.fields(OursParams)}
+    over = {}
+    for item in items:
+        name, _, value = item.partition("=")
+        if name not in fields or not value:
+            raise SystemExit(f"--ours-set: not FIELD=VALUE with an OursParams field: {item!r}")
+        kind = type(getattr(OursParams(), name))
+        over[name] = tuple(float(v) for v in value.split(",")) if kind is tuple else kind(value)
+    return replace(OursParams(), **over)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--trials", type=int, default=None, dest="trials_given",
@@ -346,11 +364,14 @@ def main(argv=None):
                     help="the trials' preprocessing surface (default: the estimate's, core.estimate.ESTIMATE_PREPROCESS)")
     ap.add_argument("--trial-set", type=int, default=0,
                     help="0: the trials the settings were chosen on; N > 0: fresh seeds, placements and noise")
-    ap.add_argument("--population", choices=("tune", "validate", "test"), default=None,
+    ap.add_argument("--population", choices=FAMILIES, default=None,
                     help="the widened-population protocol on this family (benchmarks/population_trials.py)")
     ap.add_argument("--subjects", default="", help="--population: only these subject indices (comma-separated)")
     ap.add_argument("--posture-families", default="", help="--population: only these posture families")
     ap.add_argument("--exclude-posture-families", default="", help="--population: leave these posture families out")
+    ap.add_argument("--ours-set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="--population: an OursParams field for 'ours' (repeatable), e.g. "
+                         "locate_cost_weight_m=0 for the score-only located chest")
     args = ap.parse_args(argv)
     args.trials = 3 if args.trials_given is None else args.trials_given
     out = Path(args.out)
@@ -362,7 +383,7 @@ def main(argv=None):
         subjects = [int(x) for x in args.subjects.split(",")] if args.subjects else None
         templates = {k: load_template(k) for k in ("male", "female")}
         run_population(args.population, 8 if args.trials_given is None else args.trials, args.methods.split(","),
-                       templates, out, families, subjects)
+                       templates, out, families, subjects, ours=_ours_params(args.ours_set))
         print(f"\n-> {out}/population_{args.population}*.csv|json, TRIALS_{args.population}_*.csv", file=sys.stderr)
         return 0
     phantoms = [p for p in (args.phantoms.split(",") if args.phantoms else list_phantoms())

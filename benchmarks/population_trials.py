@@ -53,6 +53,7 @@ from echogui.core.preprocessing import preprocess
 from echogui.core.probe_pose import probe_pose
 from echogui.core.reconstruction import reconstruct
 from echogui.core.registration import RegistrationParams, register
+from echogui.core.registration.params import OursParams
 from echogui.devices.sim.capture import simulate_sweeps
 from echogui.devices.sim.population import family_bodies
 from echogui.devices.sim.trials import POSTURE_FAMILIES, draw_trial, posture_family_of
@@ -100,7 +101,8 @@ def _flat(rec: dict) -> dict:
 
 
 def run_population(family: str, n_trials: int, methods: list[str], templates: dict, out: Path,
-                   posture_families: list[str], subjects: list[int] | None = None) -> list[dict]:
+                   posture_families: list[str], subjects: list[int] | None = None,
+                   ours: OursParams | None = None) -> list[dict]:
     bodies = family_bodies(family)
     shipped = set(list_phantoms())
     subjects = list(range(len(bodies))) if subjects is None else subjects
@@ -124,7 +126,7 @@ def run_population(family: str, n_trials: int, methods: list[str], templates: di
                 # a shipped body is never its own atlas (leave-one-out, as the shipped benchmark);
                 # population bodies are in no atlas and no shape model
                 exclude = (body,) if body in shipped and m in ("ours", "multiatlas", "atlas") else ()
-                reg_params = RegistrationParams(method=m, atlas_exclude=exclude)
+                reg_params = RegistrationParams(method=m, atlas_exclude=exclude, ours=ours or OursParams())
                 reg = register(pre.points, pre.normals, "auto", reg_params,
                                templates=templates, bed_plane=pre.bed_plane)
                 pp = probe_pose(pre.points, reg.template_point_B)
@@ -157,7 +159,7 @@ def run_population(family: str, n_trials: int, methods: list[str], templates: di
     # the predicted error against the observed one (benchmarks/confidence.py: the same report offline)
     from confidence import report
 
-    report(records, plot=out / f"population_{family}_reliability.png", title=f"{family} family")
+    report(records, ours or OursParams(), plot=out / f"population_{family}_reliability.png", title=f"{family} family")
     return records
 
 

@@ -326,3 +326,30 @@ def test_patient_frame_starts_follow_the_patient_frame():
     assert np.percentile(placed[:, 2], 98) == pytest.approx(np.percentile(scan[:, 2], 98))
     assert placed[:, 0].mean() == pytest.approx(0.5 * sum(np.percentile(scan[:, 0], [5, 95])))
 
+
+
+def test_ours_locates_the_chest_by_score_and_fit_cost():
+    # tune-05 trial 3 (arms along the sides): the surface score alone prefers the chest 5 cm
+    # headward, where the model bends far from every member to fit; score + fit cost does not
+    from echogui.core.estimate import ESTIMATE_PREPROCESS
+    from echogui.core.evaluation import tangential_error
+    from echogui.core.reconstruction import reconstruct
+    from echogui.core.registration.params import OursParams
+    from echogui.devices.sim.capture import simulate_sweeps
+    from echogui.devices.sim.trials import draw_trial
+
+    arr, truth = simulate_sweeps(draw_trial("tune", 5, 3).sim_options())
+    pre = preprocess(np.asarray(reconstruct(arr, np.asarray(truth["T_C_L"])).points), ESTIMATE_PREPROCESS)
+    gt = np.asarray(truth["pmi_B"])
+    err = {}
+    for w in (0.0, OursParams().locate_cost_weight_m):
+        p = RegistrationParams(ours=replace(OursParams(), locate_cost_weight_m=w))
+        r = register(pre.points, pre.normals, "auto", p, bed_plane=pre.bed_plane)
+        err[w] = float(tangential_error(r.template_point_B, np.array([0, 0, 1.0]), gt))
+        info = r.info
+        # the located chest is the best by the criterion, recorded beside the surface score alone
+        assert info["scores_m"][0] == min(info["scores_m"])
+        assert len(info["surface_scores_m"]) == len(info["scores_m"])
+        assert info["score_m"] == info["surface_scores_m"][0]
+    assert err[0.0] > 0.040
+    assert err[OursParams().locate_cost_weight_m] < 0.020

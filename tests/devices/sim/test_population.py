@@ -42,11 +42,11 @@ def test_unknown_bodies_are_input_errors():
 def test_families_are_disjoint_and_balanced():
     ids = {f: pop.family_bodies(f) for f in pop.FAMILIES}
     all_ids = [i for f in ids.values() for i in f]
-    assert len(all_ids) == len(set(all_ids)) == 30
+    assert len(all_ids) == len(set(all_ids)) == 10 * len(pop.FAMILIES)
     assert not set(all_ids) & set(list_phantoms())   # never an atlas: not in resources/phantoms
     metas = {f: json.loads((paths.POPULATION_DIR / f"{f}.json").read_text()) for f in pop.FAMILIES}
-    assert len({m["seed"] for m in metas.values()}) == 3
-    assert len({TRIAL_SEEDS[f] for f in pop.FAMILIES}) == 3
+    assert len({m["seed"] for m in metas.values()}) == len(pop.FAMILIES)
+    assert len({TRIAL_SEEDS[f] for f in pop.FAMILIES} | {TRIAL_SEEDS["seed"]}) == len(pop.FAMILIES) + 1
     for f, m in metas.items():
         sexes = [b["sex"] for b in m["bodies"]]
         assert sexes.count("female") == 4 and sexes.count("male") == 4 and sexes.count("intermediate") == 2

@@ -8,7 +8,8 @@ scan shows, from starts the scan's own geometry gives.
    offsets; each refined by a rigid fit of the mean shape on a coarse copy of the scan and
    scored by the model's truncated distance to the scan.
 3. The best ``refine`` distinct starts are fitted by a stiff model (``locate_modes``
-   directions: it decides where the chest is); the best of those is given the full model
+   directions: it decides where the chest is); the best of those by score plus fit cost
+   (``locate_cost_weight_m``) is given the full model
    (pose and shape, occluders in front of the skin left out), held near that pose.
 4. The PMI is the fitted model's; ``probe_pose`` puts it on the scan.
 5. The predicted error (``placement_uncertainty``): how far the point could as well be,
@@ -136,13 +137,13 @@ def register_ours(template, cands, ctx: ScanContext, params: RegistrationParams)
                                     f"chest at {vc * 100:+.0f} cm, lateral {lat * 100:+.0f} cm: score {s * 1000:.1f} mm"
                                     + (f"; rejected: {why}" if why else "")))
             if not why:
-                scored.append((s, vc, lat, f.T_B_P, f.point_B))
+                scored.append((s, vc, lat, f.T_B_P, f.point_B, s + op.locate_cost_weight_m * f.cost))
     tm["starts_s"] = time.perf_counter() - t0
     if not scored:
         return _failed(ctx, "the chest model could not be placed on the trunk", attempts, frame)
     scored.sort(key=lambda x: x[0])
     chosen = []
-    for s, vc, lat, T, _ in scored:
+    for s, vc, lat, T, *_ in scored:
         if all(np.linalg.norm(T[:3, 3] - c[3][:3, 3]) > op.distinct_m for c in chosen):
             chosen.append((s, vc, lat, T))
         if len(chosen) >= op.refine:
@@ -162,14 +163,19 @@ def register_ours(template, cands, ctx: ScanContext, params: RegistrationParams)
         why = _plausible(f.T_B_P, frame, op, heights)
         s = _score(f.vertices_B, f.T_B_P, footprint, pts, nrm, tree, op.score_cap_m, sp.occlusion_m)
         attempts.append(Attempt("model", "locate", 1.0, f.coverage, f.rms_m,
-                                f"from chest at {vc * 100:+.0f} cm: score {s * 1000:.1f} mm"
+                                f"from chest at {vc * 100:+.0f} cm: score {s * 1000:.1f} mm, fit cost {f.cost:.3f}"
                                 + (f"; rejected: {why}" if why else "")))
         if not why:
-            located.append((s, f, vc))
+            located.append((s, f, vc, s + op.locate_cost_weight_m * f.cost))
     fits = []
     if located:
-        located.sort(key=lambda x: x[0])
-        s_loc, f_loc, vc = located[0]
+        # the located chest is the one with the best surface score *and* fit objective (data +
+        # the shape prior): a place the model explains only by bending far from every member
+        # (the shape prior's share of the cost) is not where the chest is, however much of the
+        # scan it covers (tune family: the surface score alone slid 12 of 80 chests > 20 mm,
+        # most 5-7 cm headward, the wrong placement always the costlier fit)
+        located.sort(key=lambda x: x[3])
+        s_loc, f_loc, vc, _ = located[0]
         try:
             f = sm.fit(model, pts, nrm, f_loc.T_B_P, np.r_[f_loc.coefficients, np.zeros(len(model.sd) - len(stiff.sd))],
                        sp, tree=tree, pose_prior=(f_loc.T_B_P, op.pose_sigma_m, np.radians(op.pose_sigma_deg)))
@@ -184,8 +190,11 @@ def register_ours(template, cands, ctx: ScanContext, params: RegistrationParams)
         return _failed(ctx, "the chest model fit failed from every start", attempts, frame)
     fits.sort(key=lambda x: x[0])
     score, best, vc = fits[0]
-    alternatives = [(x[0], x[1].point_B) for x in located] + [(x[0], x[4]) for x in scored]
-    uncertainty, evidence = placement_uncertainty(best.point_B, f_loc.point_B, s_loc, alternatives, frame.anterior, op)
+    # every placement weighed by the criterion that chose (score + cost), so that a place the
+    # surface score alone prefers still counts as a doubt
+    alternatives = [(x[3], x[1].point_B) for x in located] + [(x[5], x[4]) for x in scored]
+    uncertainty, evidence = placement_uncertainty(best.point_B, f_loc.point_B, located[0][3], alternatives,
+                                                  frame.anterior, op)
     converged = uncertainty <= op.converged_max_m
     reason = "" if converged else (
         f"predicted error {uncertainty * 1000:.0f} mm (more than {op.converged_max_m * 1000:.0f} mm): "
@@ -201,8 +210,8 @@ def register_ours(template, cands, ctx: ScanContext, params: RegistrationParams)
                             "coefficients": best.coefficients, "rms_m": best.rms_m, "coverage": best.coverage,
                             "cost": best.cost, "T_B_P": best.T_B_P, "vertices_B": best.vertices_B,
                             "pmi_cov_B": best.pmi_cov_B, "n_pairs": best.n_pairs},
-            "score_m": score, "scores_m": [x[0] for x in located],
-            "start_scores_m": [x[0] for x in scored], "start_points_B": [x[4] for x in scored], "fit_points_B": [x[1].point_B for x in located],
+            "score_m": score, "scores_m": [x[3] for x in located], "surface_scores_m": [x[0] for x in located],
+            "start_scores_m": [x[5] for x in scored], "start_surface_scores_m": [x[0] for x in scored], "start_points_B": [x[4] for x in scored], "fit_points_B": [x[1].point_B for x in located],
             "gender": gender, "timings_s": tm, "selection_cost_m": score, "evidence": evidence}
     tm["total_s"] = time.perf_counter() - t_start
     return RegistrationResult(T_B_template=best.T_B_P, scale=1.0, fitness=f_icp, inlier_rmse_m=rmse,

@@ -130,12 +130,14 @@ class OursParams:
     locate_modes: int = 10                # ... in the fit that decides where the chest is
     pose_sigma_m: float = 0.015           # the full shape fit held this near the located pose
     pose_sigma_deg: float = 3.0
+    locate_cost_weight_m: float = 0.02    # the located chest: min score + this x the stiff fit's cost
+                                          # (tune family: 0.015-0.03 alike; 0 = the score alone)
     # The predicted error (uncertainty_m: the expected RMS error of the PMI along the skin)
     # and what converged means: see ours.placement_uncertainty. floor and temperature chosen
     # on the tune family, the bound on tune + validate, never on test: benchmarks/confidence.py.
     floor_m: float = 0.009                # the error on a chest the model explains without doubt
     score_temperature_m: float = 0.0003   # how much worse (in score) an alternative may be and still count
-    converged_max_m: float = 0.011        # converged: predicted error at most this (the promise: within 20 mm)
+    converged_max_m: float = 0.0105       # converged: predicted error at most this (the promise: within 20 mm)
 
 
 @dataclass(frozen=True)
