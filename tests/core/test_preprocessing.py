@@ -137,6 +137,30 @@ def test_a_tilted_bed_is_found():
     assert np.degrees(np.arccos(plane[:3] @ R[:, 2])) < 1.0 and abs(plane[3]) < 0.003, plane
 
 
+def test_a_tilted_flank_beneath_the_bed_does_not_make_the_floor_the_bed():
+    # A flank's plane tilted 24 deg (facing up within the bed's angle) passes 5 cm beneath the
+    # bed's plane near the origin: it is no support under the bed, which only a parallel plane
+    # (the bed under the tops of the arms) is. Counting it made the floor the bed of a
+    # shipped phantom's capture (female_thin_small, trial 3).
+    from dataclasses import replace
+
+    rng = np.random.default_rng(7)
+    x, y = rng.uniform(-0.45, 0.1, 30000), rng.uniform(-0.3, 0.3, 30000)
+    trunk = np.abs(x + 0.2) < 0.17
+    z = np.where(trunk, 0.2 * np.sqrt(np.clip(1 - ((x + 0.2) / 0.17) ** 2, 0, 1)), 0.0)
+    xf = rng.uniform(0.12, 0.3, 6000)
+    flank = np.c_[xf, rng.uniform(-0.3, 0.3, 6000), np.tan(np.radians(24.0)) * (xf - 0.12)]
+    floor = np.c_[rng.uniform(-0.8, 0.8, 12000), rng.uniform(-0.6, 0.6, 12000), np.full(12000, -0.55)]
+    pts = np.r_[np.c_[x, y, z], flank, floor]
+    pts = pts + rng.normal(0, 0.002, pts.shape)
+    up = np.array([0.0, 0.0, 1.0])
+    plane, _ = find_bed_plane(pts, up, PreprocessParams())
+    assert plane[2] > 0.999 and abs(plane[3]) < 0.003, plane
+    # counting any plane beneath (the rule before) rejects the bed for another plane
+    old, _ = find_bed_plane(pts, up, replace(PreprocessParams(), bed_parallel_deg=90.0))
+    assert not (old[2] > 0.999 and abs(old[3]) < 0.003), old
+
+
 def _scene_distance(meshes, pts):
     scene = o3d.t.geometry.RaycastingScene()
     for m in meshes:

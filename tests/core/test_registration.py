@@ -329,8 +329,8 @@ def test_patient_frame_starts_follow_the_patient_frame():
 
 
 def test_ours_locates_the_chest_by_score_and_fit_cost():
-    # tune-05 trial 3 (arms along the sides): the surface score alone prefers the chest 5 cm
-    # headward, where the model bends far from every member to fit; score + fit cost does not
+    # tune-03 trial 6 (an arm abducted): the surface score alone prefers the chest 7-10 cm
+    # footward, where the model bends far from every member to fit; score + fit cost does not
     from echogui.core.estimate import ESTIMATE_PREPROCESS
     from echogui.core.evaluation import tangential_error
     from echogui.core.reconstruction import reconstruct
@@ -338,7 +338,7 @@ def test_ours_locates_the_chest_by_score_and_fit_cost():
     from echogui.devices.sim.capture import simulate_sweeps
     from echogui.devices.sim.trials import draw_trial
 
-    arr, truth = simulate_sweeps(draw_trial("tune", 5, 3).sim_options())
+    arr, truth = simulate_sweeps(draw_trial("tune", 3, 6).sim_options())
     pre = preprocess(np.asarray(reconstruct(arr, np.asarray(truth["T_C_L"])).points), ESTIMATE_PREPROCESS)
     gt = np.asarray(truth["pmi_B"])
     err = {}

@@ -65,6 +65,8 @@ class PreprocessParams:
     bed_support_depth_m: float = 0.15      # no upward-facing surface this close below the bed ...
     bed_max_below_fraction: float = 0.02   # ... beyond this fraction of the coarse cloud
     bed_sink_m: float = 0.04               # ... except a soft mattress's dip around the body
+    bed_parallel_deg: float = 5.0          # another plane beneath counts as the bed's support only
+                                           # this near parallel (a flank's tilted plane is none)
     bed_margin_m: float = 0.010            # keep points this far above the bed
     # outliers
     sor_neighbours: int = 20
@@ -221,6 +223,7 @@ def find_bed_plane(points: np.ndarray, anterior: np.ndarray, params: PreprocessP
         if n_on >= min_inliers and plane[:3] @ anterior >= cos_max:
             candidates.append(plane)
     best = None
+    cos_parallel = np.cos(np.radians(params.bed_parallel_deg))
     for plane in candidates:
         height = points @ plane[:3] + plane[3]
         above = np.count_nonzero(height > params.body_min_height_m)
@@ -237,8 +240,11 @@ def find_bed_plane(points: np.ndarray, anterior: np.ndarray, params: PreprocessP
         below = (h_sub < -params.bed_sink_m) & (h_sub > -params.bed_support_depth_m) & facing
         if np.count_nonzero(below) > params.bed_max_below_fraction * len(sub):
             continue
+        # (a tilted plane, a flank's, crosses beneath the bed somewhere whatever its offset:
+        # only a parallel one is the bed under the tops of the arms; measured: a flank's plane
+        # tilted 24 deg made the floor the bed of a shipped phantom's capture)
         if any(2.0 * params.plane_distance_m < _offset(plane, anterior) - _offset(other, anterior)
-               < params.bed_support_depth_m for other in candidates):
+               < params.bed_support_depth_m and abs(plane[:3] @ other[:3]) >= cos_parallel for other in candidates):
             continue
         if best is None or _offset(plane, anterior) > _offset(best, anterior):
             best = plane

@@ -5,8 +5,10 @@ scan shows, from starts the scan's own geometry gives.
    extent along the head axis. Nothing about where the sweeps were aimed is assumed.
 2. Starts: the model's mean chest laid on the bed plane, its midline on the trunk's, turned
    by the yaw, at head-axis positions every ``start_step_m`` along the trunk and at lateral
-   offsets; each refined by a rigid fit of the mean shape on a coarse copy of the scan and
-   scored by the model's truncated distance to the scan.
+   offsets, dropped onto the scan beneath it (a large build's chest is far higher above the
+   bed than the members' median); each refined by a
+   fit of the mean shape on a coarse copy of the scan and scored by the model's truncated
+   distance to the scan.
 3. The best ``refine`` distinct starts are fitted by a stiff model (``locate_modes``
    directions: it decides where the chest is); the best of those by score plus fit cost
    (``locate_cost_weight_m``) is given the full model
@@ -76,6 +78,17 @@ def _score(Y, T, footprint, pts, nrm, tree, cap, occlusion_m) -> float:
     return float(np.sqrt(np.mean(r1 ** 2) + (np.mean(r2 ** 2) if len(r2) else cap ** 2)))
 
 
+def _drop_height(Y, pts, across_tree, left, head, anterior, radius_m) -> float:
+    """How far to move the model's vertices Y along anterior to meet the scan beneath them:
+    the median, over vertices with a scan point within `radius_m` across, of the nearest such
+    point's height minus the vertex's (0 when fewer than a tenth of the vertices have one)."""
+    d, j = across_tree.query(np.c_[Y @ left, Y @ head], distance_upper_bound=radius_m)
+    ok = np.isfinite(d)
+    if ok.sum() < 0.1 * len(Y):
+        return 0.0
+    return float(np.median(pts[j[ok]] @ anterior - Y[ok] @ anterior))
+
+
 def _plausible(T, frame, op, heights) -> str:
     """Why a fitted pose cannot be this patient lying on this bed ('' when it can): tilted off
     the bed, or its chest centre lower or higher above the bed than any member's allows."""
@@ -119,9 +132,20 @@ def register_ours(template, cands, ctx: ScanContext, params: RegistrationParams)
     if len(centres) == 0:
         centres = np.array([0.5 * (lo + hi)])
     scored = []
+    # each start is dropped onto the scan along the anterior axis (the median height difference
+    # between the mean chest's vertices and the scan beneath them): a chest far higher above
+    # the bed than the members' median (a large build) is then still within the coarse fit's
+    # reach, which it was not from the members' height (shipped female_heavy_large: 7 cm low;
+    # mean e_par on tune / validate: 9.9 / 21.3 -> 10.5 / 21.0 mm; on the shipped phantoms, with
+    # the bed-plane fix of core.preprocessing: 27.5 / 147 mm mean / worst -> 7.5 / 12.8 mm)
+    left = np.cross(frame.head, frame.anterior)
+    across = np.c_[coarse_pts @ left, coarse_pts @ frame.head]
+    across_tree = cKDTree(across)
     for vc in centres:
         for lat in op.lateral_offsets_m:
             T0 = _pose(frame, vc, height, lat)
+            T0[:3, 3] += frame.anterior * _drop_height(model.mean @ T0[:3, :3].T + T0[:3, 3], coarse_pts, across_tree,
+                                                       left, frame.head, frame.anterior, op.coarse_distance_m)
             try:
                 f = sm.fit(coarse_model, coarse_pts, coarse_nrm, T0, None, sp, tree=coarse_tree,
                            rigid_only=op.coarse_modes == 0, iterations=op.coarse_iterations,
