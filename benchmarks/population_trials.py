@@ -13,10 +13,30 @@ family the mean, worst, within-subject SD and converged share, then the worst tr
 After the table comes the reliability report of the predicted error (benchmarks/confidence.py;
 `population_FAMILY_reliability.png` beside the CSVs).
 
-Only the `tune` family is for looking at while developing; `validate` and `test` are kept
-unseen until the method is frozen (issue 10).
+Only the `tune` family is for looking at while developing; `validate` and the test families
+are kept unseen until the method is frozen (issue 10). `test` has been looked at (run once,
+2026-12-25 a.m.); `test2` (bodies and trial seeds of its own) was run once with the method
+below frozen. A new method needs a new held-out family (add it to FAMILY_SEEDS in
+tools/phantoms/population.py, FAMILIES, TRIAL_SEEDS; `tools/make_population.py --family F`).
+A trial whose body cannot take its posture (no forearm rest on the abdomen clears the PMI in 30
+draws) is left out and listed (test2: 4 of 80, all of test2-00's abdomen trials).
 
-Figures, 2026-12-25, 'ours' = the chest shape model of its own 80-body family (prior weight 40),
+Figures, 2026-12-25 p.m., 'ours' as above but the located chest chosen by surface score + 0.02 m
+x the stiff fit's cost and each start dropped onto the scan (bound 10.5 mm from tune + validate);
+`--methods ours` (test2: `ours,paper`, and 13cc59e's 'ours' run from a checkout of that commit):
+  tune      ours 10.5 / 79 mm, 2 of 80 > 20 mm, 52 % converged, converged worst 15.6 mm
+  validate  ours 20.1 / 128 mm, 13 of 80 > 20 mm, 45 % converged, converged worst 16.9 mm
+  test2 (held out; the figure to report), 76 trials:
+    ours   sides 26.2 / 161 mm, 25 % converged; abducted 16.5 / 105, 65 %; abdomen 17.5 / 65,
+           67 %; mixed_neck 15.2 / 75, 67 %; all 19.0 / 161 mm (median 11.5), within-subject SD
+           25.7 mm, 55 % converged (42 of 76), converged mean 12.1 mm, 3 converged > 20 mm
+           (24.2, 25.8, 65.4 mm; the worst slid 65 mm headward on the shortest body, 1.38 m)
+    13cc59e's ours  all 24.6 / 204 mm, 22 % converged, converged mean 15.1, 2 converged > 20 mm
+    paper  all 29.2 / 217 mm, 66 % converged, 25 converged > 20 mm; better than 'ours' on
+           `sides` (22.2 / 81 mm) and by worst on `mixed_neck` (68 vs 75 mm)
+  (docs/reliability_test2_family.png).
+
+Figures, 2026-12-25 a.m., 'ours' = the chest shape model of its own 80-body family (prior weight 40),
 its confidence constants from tune (+ validate for the bound: benchmarks/confidence.py);
 10 bodies x 8 trials a family, `--methods ours,paper`; mean / worst e_∥ over all trials:
   tune      ours 13.5 / 104 and 16.3 / 80 mm (two halves of 40), 9 of 80 > 20 mm;
@@ -55,6 +75,7 @@ from echogui.core.reconstruction import reconstruct
 from echogui.core.registration import RegistrationParams, register
 from echogui.core.registration.params import OursParams
 from echogui.devices.sim.capture import simulate_sweeps
+from echogui.devices.sim.patient import PatientError
 from echogui.devices.sim.population import family_bodies
 from echogui.devices.sim.trials import POSTURE_FAMILIES, draw_trial, posture_family_of
 
@@ -106,13 +127,20 @@ def run_population(family: str, n_trials: int, methods: list[str], templates: di
     bodies = family_bodies(family)
     shipped = set(list_phantoms())
     subjects = list(range(len(bodies))) if subjects is None else subjects
-    records = []
+    records, undrawable = [], []
     for s in subjects:
         for k in range(n_trials):
             if posture_family_of(s, k) not in posture_families:
                 continue
             t0 = time.perf_counter()
-            tr = draw_trial(family, s, k)
+            try:
+                tr = draw_trial(family, s, k)
+            except PatientError as exc:
+                # a body this posture cannot be drawn on (e.g. no forearm rest on its abdomen
+                # clears the PMI): left out, said, and counted in the table's heading
+                undrawable.append(f"{family}:{s}:{k}")
+                print(f"  trial left out: {exc}", file=sys.stderr, flush=True)
+                continue
             arr, truth = simulate_sweeps(tr.sim_options())
             raw = np.asarray(reconstruct(arr, np.asarray(truth["T_C_L"])).points)
             t_sim = time.perf_counter() - t0
@@ -155,6 +183,8 @@ def run_population(family: str, n_trials: int, methods: list[str], templates: di
                       f"ant {v[2] * 1e3:+6.1f} mm)  sim {t_sim:.1f}s pre {t_pre:.1f}s reg {t_reg:.1f}s",
                       file=sys.stderr, flush=True)
     _write(records, family, methods, out)
+    if undrawable:
+        print(f"\n{len(undrawable)} trial(s) left out, no valid draw: {', '.join(undrawable)}")
     _table(records, methods, posture_families)
     # the predicted error against the observed one (benchmarks/confidence.py: the same report offline)
     from confidence import report
