@@ -22,6 +22,7 @@ scan shows, from starts the scan's own geometry gives.
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -141,27 +142,34 @@ def register_ours(template, cands, ctx: ScanContext, params: RegistrationParams)
     left = np.cross(frame.head, frame.anterior)
     across = np.c_[coarse_pts @ left, coarse_pts @ frame.head]
     across_tree = cKDTree(across)
-    for vc in centres:
-        for lat in op.lateral_offsets_m:
-            T0 = _pose(frame, vc, height, lat)
-            T0[:3, 3] += frame.anterior * _drop_height(model.mean @ T0[:3, :3].T + T0[:3, 3], coarse_pts, across_tree,
-                                                       left, frame.head, frame.anterior, op.coarse_distance_m)
-            try:
-                f = sm.fit(coarse_model, coarse_pts, coarse_nrm, T0, None, sp, tree=coarse_tree,
-                           rigid_only=op.coarse_modes == 0, iterations=op.coarse_iterations,
-                           distance_start_m=op.coarse_distance_m)
-            except sm.FitError as exc:
-                attempts.append(Attempt("model", "start", 1.0, 0.0, float("nan"),
-                                        f"chest at {vc * 100:+.0f} cm, lateral {lat * 100:+.0f} cm: {exc}"))
-                continue
-            why = _plausible(f.T_B_P, frame, op, heights)
-            s = _score(f.vertices_B, f.T_B_P, footprint, coarse_pts, coarse_nrm, coarse_tree, op.score_cap_m,
-                       sp.occlusion_m)
-            attempts.append(Attempt("model", "start", 1.0, f.coverage, f.rms_m,
-                                    f"chest at {vc * 100:+.0f} cm, lateral {lat * 100:+.0f} cm: score {s * 1000:.1f} mm"
-                                    + (f"; rejected: {why}" if why else "")))
-            if not why:
-                scored.append((s, vc, lat, f.T_B_P, f.point_B, s + op.locate_cost_weight_m * f.cost))
+
+    def start(vc, lat):
+        """One start's coarse fit: (its Attempt, its entry for `scored` or None)."""
+        T0 = _pose(frame, vc, height, lat)
+        T0[:3, 3] += frame.anterior * _drop_height(model.mean @ T0[:3, :3].T + T0[:3, 3], coarse_pts, across_tree,
+                                                   left, frame.head, frame.anterior, op.coarse_distance_m)
+        where = f"chest at {vc * 100:+.0f} cm, lateral {lat * 100:+.0f} cm"
+        try:
+            f = sm.fit(coarse_model, coarse_pts, coarse_nrm, T0, None, sp, tree=coarse_tree,
+                       rigid_only=op.coarse_modes == 0, iterations=op.coarse_iterations,
+                       distance_start_m=op.coarse_distance_m)
+        except sm.FitError as exc:
+            return Attempt("model", "start", 1.0, 0.0, float("nan"), f"{where}: {exc}"), None
+        why = _plausible(f.T_B_P, frame, op, heights)
+        s = _score(f.vertices_B, f.T_B_P, footprint, coarse_pts, coarse_nrm, coarse_tree, op.score_cap_m,
+                   sp.occlusion_m)
+        attempt = Attempt("model", "start", 1.0, f.coverage, f.rms_m,
+                          f"{where}: score {s * 1000:.1f} mm" + (f"; rejected: {why}" if why else ""))
+        return attempt, (None if why else (s, vc, lat, f.T_B_P, f.point_B, s + op.locate_cost_weight_m * f.cost))
+
+    # the starts are independent: on threads (the k-d tree queries release the GIL), their
+    # results taken in the starts' order, so the same scan gives the same search
+    grid = [(vc, lat) for vc in centres for lat in op.lateral_offsets_m]
+    with ThreadPoolExecutor(max_workers=max(1, op.threads)) as pool:
+        for attempt, entry in pool.map(lambda a: start(*a), grid):
+            attempts.append(attempt)
+            if entry is not None:
+                scored.append(entry)
     tm["starts_s"] = time.perf_counter() - t0
     if not scored:
         return _failed(ctx, "the chest model could not be placed on the trunk", attempts, frame)
@@ -177,20 +185,25 @@ def register_ours(template, cands, ctx: ScanContext, params: RegistrationParams)
     # along the trunk (measured: it made a 9 cm slide score better than the right place)
     t0 = time.perf_counter()
     stiff = model.truncated(op.locate_modes)
-    located = []
-    for s0, vc, lat, T in chosen:
+    def locate(vc, T):
+        """One refined start's stiff fit: (its Attempt, its entry for `located` or None)."""
         try:
             f = sm.fit(stiff, pts, nrm, T, None, sp, tree=tree)
         except sm.FitError as exc:
-            attempts.append(Attempt("model", "locate", 1.0, 0.0, float("nan"), f"from chest at {vc * 100:+.0f} cm: {exc}"))
-            continue
+            return Attempt("model", "locate", 1.0, 0.0, float("nan"), f"from chest at {vc * 100:+.0f} cm: {exc}"), None
         why = _plausible(f.T_B_P, frame, op, heights)
         s = _score(f.vertices_B, f.T_B_P, footprint, pts, nrm, tree, op.score_cap_m, sp.occlusion_m)
-        attempts.append(Attempt("model", "locate", 1.0, f.coverage, f.rms_m,
-                                f"from chest at {vc * 100:+.0f} cm: score {s * 1000:.1f} mm, fit cost {f.cost:.3f}"
-                                + (f"; rejected: {why}" if why else "")))
-        if not why:
-            located.append((s, f, vc, s + op.locate_cost_weight_m * f.cost))
+        attempt = Attempt("model", "locate", 1.0, f.coverage, f.rms_m,
+                          f"from chest at {vc * 100:+.0f} cm: score {s * 1000:.1f} mm, fit cost {f.cost:.3f}"
+                          + (f"; rejected: {why}" if why else ""))
+        return attempt, (None if why else (s, f, vc, s + op.locate_cost_weight_m * f.cost))
+
+    located = []
+    with ThreadPoolExecutor(max_workers=max(1, op.threads)) as pool:
+        for attempt, entry in pool.map(lambda c: locate(c[1], c[3]), chosen):
+            attempts.append(attempt)
+            if entry is not None:
+                located.append(entry)
     fits = []
     if located:
         # the located chest is the one with the best surface score *and* fit objective (data +

@@ -120,6 +120,7 @@ class OursParams:
     start_margin_m: float = 0.06          # from the trunk's ends
     lateral_offsets_m: tuple = (-0.02, 0.0, 0.02)
     coarse_iterations: int = 10
+    threads: int = 2                      # the starts' and the stiff fits run on this many threads
     coarse_distance_m: float = 0.06
     score_cap_m: float = 0.015            # truncation of the model-to-scan distance in the score
     distinct_m: float = 0.025             # refined starts at least this far apart
