@@ -247,6 +247,18 @@ def test_ours_is_deterministic_and_records_its_search():
     assert set(r1.info["timings_s"]) == {"torso_s", "starts_s", "fit_s", "total_s"}
 
 
+def test_ours_on_threads_searches_as_on_one():
+    # the starts and the stiff fits run on threads; their results are taken in order
+    from echogui.core.registration.params import OursParams
+
+    one = RegistrationParams(method="ours", atlas_exclude=("male_tall_slim",), ours=replace(OursParams(), threads=1))
+    _, r1, _ = _held_out("male_tall_slim", 3, one)
+    _, r2, _ = _held_out("male_tall_slim", 3)
+    assert RegistrationParams().ours.threads == 2
+    assert np.array_equal(r1.template_point_B, r2.template_point_B) and r1.uncertainty_m == r2.uncertainty_m
+    assert [a.note for a in r1.attempts] == [a.note for a in r2.attempts]
+
+
 def test_ours_template_choice_restricts_the_shape_model_by_sex():
     from echogui.core.shape_model import load_members
 
