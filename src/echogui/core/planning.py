@@ -211,7 +211,8 @@ CHEST_ABOVE_CLAVICLE_M = 0.03
 
 def chest_from_body(nominal: ChestRegion, landmarks_B: dict | None = None, body_points_B: np.ndarray | None = None,
                     *, below_xiphoid_m: float = CHEST_BELOW_XIPHOID_M, above_clavicle_m: float = CHEST_ABOVE_CLAVICLE_M,
-                    max_shift_m: float = 0.05, skin_margin_m: float = 0.01) -> tuple[ChestRegion, dict]:
+                    max_shift_m: float = 0.05, skin_margin_m: float = 0.01,
+                    head_limit_m: float | None = None) -> tuple[ChestRegion, dict]:
     """The chest envelope for the sweeps from a body already seen (a previous examination's
     registered atlas, `landmarks_B`: 'xiphisternal_junction' and 'sternoclavicular_joint_left'/
     '_right' in {B}; its scan, `body_points_B`), instead of the layout's envelope for any adult.
@@ -219,7 +220,8 @@ def chest_from_body(nominal: ChestRegion, landmarks_B: dict | None = None, body_
     Along the head axis the chest runs from `below_xiphoid_m` below the xiphisternal junction
     to `above_clavicle_m` beyond the higher sternoclavicular joint, each end kept within
     `max_shift_m` of the nominal envelope's (a misregistered look cannot send the sweeps
-    elsewhere). The chest top stays the nominal one unless the body rises above it (the 99th
+    elsewhere), and the head end at most `head_limit_m` (along the head axis from the nominal
+    centre: where the gate's head plane stops the sweeps, `core.first_look.head_limit`). The chest top stays the nominal one unless the body rises above it (the 99th
     percentile of the points over the chest's footprint + `skin_margin_m`): never lower, so
     each sweep's LiDAR footprint across the body is what the nominal plan gives. Returns the
     region and what was used ({'length_m', 'ends_m' (along the head axis from the nominal
@@ -240,6 +242,10 @@ def chest_from_body(nominal: ChestRegion, landmarks_B: dict | None = None, body_
             raise ValueError(f"the chest found is {1000 * (hi - lo):.0f} mm long: not a chest")
         lo = float(np.clip(lo, lo0 - max_shift_m, lo0 + max_shift_m))
         hi = float(np.clip(hi, hi0 - max_shift_m, hi0 + max_shift_m))
+        if head_limit_m is not None:
+            hi = min(hi, float(head_limit_m))
+        if hi - lo < 0.10:
+            raise ValueError(f"the chest left inside the limits is {1000 * (hi - lo):.0f} mm long: not a chest")
         used.append("landmarks")
     raised = 0.0
     if body_points_B is not None and len(body_points_B):

@@ -49,9 +49,13 @@ class TorsoError(RuntimeError):
 
 def find_torso(points: np.ndarray, head: np.ndarray, anterior: np.ndarray, bed_plane=None,
                threshold: float = 0.5, min_row_width_m: float = 0.12, width_band: float = 0.3,
-               upper_fraction: float = 1.0) -> TorsoFrame:
+               upper_fraction: float = 1.0, cell_m: float = CELL_M, contiguous: bool = False) -> TorsoFrame:
     """The trunk's frame on a preprocessed cloud (points (N,3) in {B}); `bed_plane` (a, b, c, d)
-    with its normal toward anterior (preprocessing's), or None: the lowest 1 % of the points."""
+    with its normal toward anterior (preprocessing's), or None: the lowest 1 % of the points.
+    `cell_m`: the height map's cell, larger than the spacing of the scan lines (a first look's
+    fast pass draws them 2.5 cm apart: core.first_look). `contiguous`: the trunk's range is the
+    longest run of consecutive wide rows (a head on a pillow beyond a narrow neck is not the
+    trunk), not every wide row's."""
     left = np.cross(head, anterior)
     u, v, w = points @ left, points @ head, points @ anterior
     if bed_plane is not None and np.all(np.isfinite(bed_plane)):
@@ -60,8 +64,8 @@ def find_torso(points: np.ndarray, head: np.ndarray, anterior: np.ndarray, bed_p
     else:
         bed = float(np.percentile(w, 1))
     h = w - bed
-    i = np.floor((u - u.min()) / CELL_M).astype(int)
-    j = np.floor((v - v.min()) / CELL_M).astype(int)
+    i = np.floor((u - u.min()) / cell_m).astype(int)
+    j = np.floor((v - v.min()) / cell_m).astype(int)
     H = np.full((i.max() + 1, j.max() + 1), -np.inf)
     np.maximum.at(H, (i, j), h)
     row_max = H.max(axis=0)
@@ -84,14 +88,16 @@ def find_torso(points: np.ndarray, head: np.ndarray, anterior: np.ndarray, bed_p
             continue
         runs = np.split(col, np.flatnonzero(np.diff(col) > 1) + 1)
         r = max(runs, key=len)
-        lo, hi = u.min() + r[0] * CELL_M, u.min() + (r[-1] + 1) * CELL_M
+        lo, hi = u.min() + r[0] * cell_m, u.min() + (r[-1] + 1) * cell_m
         centres.append(0.5 * (lo + hi))
         widths.append(hi - lo)
-        vs.append(v.min() + (jj + 0.5) * CELL_M)
+        vs.append(v.min() + (jj + 0.5) * cell_m)
     centres, widths, vs = map(np.asarray, (centres, widths, vs))
     wide = widths >= max(min_row_width_m, 0.7 * float(np.median(widths)))
     if wide.sum() < 5:
         raise TorsoError("the trunk on the scan is too short or too narrow")
+    if contiguous:
+        wide = _longest_run(wide, vs, 1.5 * cell_m)
     v_lo, v_hi = float(vs[wide].min()), float(vs[wide].max())
     # the midline from the rows of a typical width (a forearm bridging out to the arm widens a
     # row; an arm lying against the flank too) and, optionally, from the upper (chest) rows only
@@ -100,9 +106,19 @@ def find_torso(points: np.ndarray, head: np.ndarray, anterior: np.ndarray, bed_p
     if use.sum() < 5:
         use = wide
     a, b = _robust_line(vs[use], centres[use])
-    a, b = _symmetric_line(H, trunk, u.min(), v.min(), a, b, v_lo, v_hi)
+    a, b = _symmetric_line(H, trunk, u.min(), v.min(), a, b, v_lo, v_hi, cell_m=cell_m)
     return TorsoFrame(left=left, head=np.asarray(head, float), anterior=np.asarray(anterior, float), bed_offset_m=bed,
                       midline_a_m=a, midline_b=b, top_m=top, head_range_m=(v_lo, v_hi), width_m=w_med)
+
+
+def _longest_run(wide: np.ndarray, vs: np.ndarray, max_step: float) -> np.ndarray:
+    """`wide` kept only on its longest run of rows each within `max_step` of the previous."""
+    idx = np.flatnonzero(wide)
+    runs = np.split(idx, np.flatnonzero(np.diff(vs[idx]) > max_step) + 1)
+    best = max(runs, key=lambda r: vs[r[-1]] - vs[r[0]])
+    out = np.zeros_like(wide)
+    out[best] = True
+    return out
 
 
 def _robust_line(x, y, iterations: int = 10, max_slope: float = np.tan(np.radians(20.0))):
@@ -121,13 +137,13 @@ def _robust_line(x, y, iterations: int = 10, max_slope: float = np.tan(np.radian
 
 
 def _symmetric_line(H, trunk, u0, v0, a, b, v_lo, v_hi, cap_m: float = 0.03, span_m: float = 0.12,
-                    yaw_span_deg: float = 16.0):
+                    yaw_span_deg: float = 16.0, cell_m: float = CELL_M):
     """The line u = a + b v about which the trunk's heights are most symmetric: a mirror
     reflection of every trunk cell, the truncated height difference to the cell it lands on
     (cap_m where it lands off the trunk), coarse (1 cm, 2 deg) then fine (2.5 mm, 0.5 deg)."""
     I, J = np.nonzero(trunk)
-    u = u0 + (I + 0.5) * CELL_M
-    v = v0 + (J + 0.5) * CELL_M
+    u = u0 + (I + 0.5) * cell_m
+    v = v0 + (J + 0.5) * cell_m
     h = H[I, J]
     Hf = np.where(trunk, H, -1.0)
     vm = 0.5 * (v_lo + v_hi)
@@ -140,8 +156,8 @@ def _symmetric_line(H, trunk, u0, v0, a, b, v_lo, v_hi, cap_m: float = 0.03, spa
             th = np.radians(yaw)
             nx, ny = np.cos(th), -np.sin(th)              # unit normal of the line
             d = (u[None] - cs[:, None]) * nx + (v - vm)[None] * ny
-            Im = np.floor((u[None] - 2 * d * nx - u0) / CELL_M).astype(int)
-            Jm = np.floor((v[None] - 2 * d * ny - v0) / CELL_M).astype(int)
+            Im = np.floor((u[None] - 2 * d * nx - u0) / cell_m).astype(int)
+            Jm = np.floor((v[None] - 2 * d * ny - v0) / cell_m).astype(int)
             ok = (Im >= 0) & (Im < H.shape[0]) & (Jm >= 0) & (Jm < H.shape[1])
             hm = np.full(Im.shape, -1.0)
             hm[ok] = Hf[Im[ok], Jm[ok]]

@@ -74,6 +74,9 @@ class SimOptions:
     # tilts and lateral offsets above
     patient: object = None              # PatientSpec | None
     sweep: object = None                # SweepSpec | None
+    # the sweeps as planned elsewhere (core.planning.SweepPath list: e.g. the first look's pass,
+    # or sweeps over a chest it found), run as they are instead of `sweep` or the planner's
+    paths: object = None
 
 
 def _phantom(opts: SimOptions):
@@ -309,7 +312,9 @@ def simulate_sweeps(opts: SimOptions = SimOptions()) -> tuple[SweepCapture, dict
     front-surface points under the key `surface_points_B` (not written to JSON)."""
     board = true_board_T_B(opts)
     ph, T_B_P, scene, patient = _scene(opts, board)
-    if opts.sweep is None:
+    if opts.paths is not None:
+        paths = list(opts.paths)
+    elif opts.sweep is None:
         paths = planning.sweep_paths(planning.chest_region(opts.layout), planning.NOMINAL_T_C_L,
                                      clearance_m=opts.clearance_m, tilts_deg=opts.tilts_deg,
                                      lateral_offsets_m=opts.lateral_offsets_m, speed_m_s=opts.speed_m_s)
