@@ -34,6 +34,10 @@ def add_arguments(p):
                    help="default: the bedside speed, 0.10 (10 mm between scan lines)")
     p.add_argument("--previous", metavar="SESSION_DIR",
                    help="a previous examination of this patient: sweep only the chest it found")
+    p.add_argument("--first-look", action="store_true",
+                   help="before a first examination: one fast high pass along the bed finds the chest and "
+                        "the sweeps cover it (the default sweeps when it finds nothing plausible; --previous "
+                        "takes precedence)")
     p.add_argument("--template", choices=("male", "female", "auto"), default="auto")
     axis_argument(p, "--head-axis", "+y", "patient's head direction in {B}")
     axis_argument(p, "--anterior-axis", "+z", "out of the patient's chest in {B}")
@@ -104,6 +108,7 @@ def options_from(args):
                        calibration=load_calibration(args.calibration) if args.calibration else None,
                        clearance_m=args.clearance_m, sweep_speed_m_s=sweep_speed, template=args.template,
                        previous_session=Path(args.previous) if args.previous else None,
+                       first_look=bool(args.first_look),
                        head_axis=args.head_axis, anterior_axis=args.anterior_axis, standoff_m=args.standoff_m,
                        move_speed_m_s=args.move_speed_m_s, move=not args.no_move)
 

@@ -11,6 +11,8 @@ Layout (file names fixed so outside tools can find them)::
       clean.ply                 preprocessed cloud
       pose.json                 contract POSE.json
       marker.json               the picked marker point (evaluation mode)
+      first_look.npz            the first look's pass before the sweeps (one-sweep capture)
+      first_look.json           what the first look found (or why nothing)
       log.txt                   the application log for this session
 
 Every write is atomic (temporary file, then rename) and the manifest is rewritten after
@@ -54,6 +56,8 @@ FILES = {
     "clean_cloud": "clean.ply",
     "pose": "pose.json",
     "marker": "marker.json",
+    "first_look_capture": "first_look.npz",  # the first look's pass (a one-sweep capture)
+    "first_look": "first_look.json",  # what it found, or why nothing (core.first_look)
 }
 LOG_FILE = "log.txt"
 POSE_KEYS = ("probe_point_m", "probe_normal", "probe_pose", "template", "scale", "fitness",
@@ -218,6 +222,15 @@ class Session:
         aborted sweep stays on disk marked `complete: false`."""
         return self._save_npz("sweeps", arrays, complete=bool(complete))
 
+    def save_first_look(self, arrays: SweepCapture | dict, found: dict) -> Path:
+        """The first look's pass and what was made of it (`workflow.first_look`)."""
+        self._save_npz("first_look_capture", arrays)
+        io.write_json_atomic(self._target("first_look"), found)
+        return self._record("first_look", found=bool(found.get("found")))
+
+    def load_first_look(self) -> dict:
+        return io.read_json(self.file("first_look"), what="first look")
+
     def save_calibration(self, result) -> Path:
         from echogui.core.calibration import save_calibration
 
@@ -379,8 +392,10 @@ class Session:
             raise InputError(f"{kind} file changed or is corrupt (checksum differs from the manifest)", p)
         if kind in ("calibration_capture", "calibration_check_capture"):
             io.load_calibration_capture(p)
-        elif kind == "sweeps":
+        elif kind in ("sweeps", "first_look_capture"):
             io.load_sweep_capture(p)
+        elif kind == "first_look":
+            io.read_json(p, what="first look")
         elif kind == "calibration":
             self.load_calibration()
         elif kind in ("raw_cloud", "clean_cloud"):

@@ -17,7 +17,7 @@ from echogui.core.calibration import CalibrationResult
 from echogui.core.errors import InputError
 from echogui.core.planning import BEDSIDE_SWEEP_SPEED_M_S
 from echogui.core.session import Session
-from echogui.devices.acquisition import AcquisitionParams
+from echogui.devices.acquisition import AcquisitionError, AcquisitionParams
 from echogui.devices.profile import DeviceProfile
 from echogui.workflow.calibrate import calibrate
 from echogui.workflow.connect import DeviceSet, connect
@@ -26,6 +26,7 @@ from echogui.workflow.estimate import estimate_params
 from echogui.workflow.estimator_service import EstimatorService
 from echogui.workflow.examination import Examination
 from echogui.workflow.move import move_to_pose, precontact_pose
+from echogui.workflow.first_look import DEFAULT_SWEEPS, plan_first_look, run_first_look
 from echogui.workflow.sweeps import chest_from_session, plan_sweeps, run_sweeps
 
 
@@ -50,6 +51,9 @@ class ExamOptions:
     # a previous examination of this patient (its session folder): the sweeps cover the chest it
     # found (workflow.sweeps.chest_from_session) instead of the layout's envelope for any adult
     previous_session: Path | None = None
+    # before a first examination: the first look's pass finds the chest (workflow.first_look);
+    # a previous examination, when given, takes precedence
+    first_look: bool = False
     template: str = "auto"
     head_axis: str = "+y"
     anterior_axis: str = "+z"
@@ -137,6 +141,8 @@ def _sweep(exam: Examination, devices: DeviceSet, options: ExamOptions, progress
         else:
             progress(f"sweeps over the {chest.summary()}", 0.0)
             exam.session.log_event("sweeps over the chest of a previous examination", **chest.info)
+    elif options.first_look:
+        chest = _first_look(exam, devices, options, progress, stop)
     plan = plan_sweeps(devices, T_C_L, clearance_m=options.clearance_m, speed_m_s=options.sweep_speed_m_s,
                        params=options.acquisition, chest=chest)
     if not plan.all_approved:
@@ -149,6 +155,26 @@ def _sweep(exam: Examination, devices: DeviceSet, options: ExamOptions, progress
     raise_if_stopped(stop)
     if not run.complete:
         raise ExamFailed("sweeps", f"stopped early ({run.message}); the partial capture is kept in the session")
+
+
+def _first_look(exam: Examination, devices: DeviceSet, options: ExamOptions, progress: Progress,
+                stop: StopToken | None):
+    """The first look's chest, or None (the default sweeps, said) when the gate refuses its pass
+    or it finds nothing plausible; a device fault during the pass fails the step."""
+    T_C_L = exam.calibration.T_C_L
+    plan = plan_first_look(devices, T_C_L, options.acquisition)
+    if not plan.all_approved:
+        why = "; ".join(r for _ok, rs in plan.verdicts for r in rs)
+        progress(f"no first look, the gate refuses its pass ({why}): {DEFAULT_SWEEPS}", 0.0)
+        exam.session.log_event("first look refused by the gate", reasons=why)
+        return None
+    try:
+        look = run_first_look(devices, exam.session, plan, T_C_L, params=options.acquisition, progress=progress,
+                              stop=stop)
+    except AcquisitionError as exc:
+        raise ExamFailed("first look", str(exc)) from exc
+    progress(look.message, 0.0)
+    return look.chest
 
 
 def _estimate(exam: Examination, estimator: EstimatorService, options: ExamOptions, progress: Progress,

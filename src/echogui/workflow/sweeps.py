@@ -90,17 +90,21 @@ class SweepRun:
 
 @dataclass
 class FoundChest:
-    """The chest of a body seen before (`chest_from_session`) for `plan_sweeps`."""
+    """The chest of a body seen before, by a previous examination (`chest_from_session`) or by
+    the first look (`workflow.first_look`), for `plan_sweeps`."""
 
     region: planning.ChestRegion
-    info: dict  # planning.chest_from_body's, + 'session' and 'atlas'
+    info: dict  # planning.chest_from_body's, + 'session' and 'atlas', or core.first_look's
 
     def summary(self) -> str:
-        lo, hi = self.info["ends_m"]
+        raised = (f", chest top raised {1000 * self.info['top_raised_m']:.0f} mm" if self.info["top_raised_m"]
+                  else "")
+        if "session" not in self.info:  # the first look's
+            return (f"chest {1000 * self.info['length_m']:.0f} mm long the first look found (clavicles at "
+                    f"{100 * self.info['clavicle_P_m']:.0f} cm, xiphoid at {100 * self.info['xiphoid_P_m']:.0f} cm "
+                    f"along the bed{raised})")
         return (f"chest {1000 * self.info['length_m']:.0f} mm long from the examination {self.info['session']} "
-                f"(atlas {self.info['atlas']}"
-                + (f", chest top raised {1000 * self.info['top_raised_m']:.0f} mm" if self.info["top_raised_m"] else "")
-                + ")")
+                f"(atlas {self.info['atlas']}{raised})")
 
 
 def chest_from_session(path, layout: planning.WorkcellLayout) -> FoundChest:
@@ -135,6 +139,12 @@ def plan_sweeps(devices: DeviceSet, T_C_L: np.ndarray, *, clearance_m: float, sp
     the layout's chest envelope, or over `chest` (a previous examination's, `chest_from_session`)."""
     region = planning.chest_region(devices.layout) if chest is None else chest.region
     paths = planning.sweep_paths(region, np.asarray(T_C_L), clearance_m=clearance_m, speed_m_s=speed_m_s)
+    return gate_paths(devices, paths, params, chest)
+
+
+def gate_paths(devices: DeviceSet, paths: list[planning.SweepPath], params: AcquisitionParams = AcquisitionParams(),
+               chest: FoundChest | None = None) -> PlannedSweeps:
+    """Linear passes with the gate's verdict on each (at `params.sweep_acc_m_s2`)."""
     verdicts, approved = [], []
     for p in paths:
         try:
