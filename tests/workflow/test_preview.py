@@ -143,3 +143,54 @@ def test_the_retreat_preview_is_the_retreat_that_runs():
     assert d.envelope.check_pose(m.T_to).ok and 0 < np.linalg.norm(back) <= AcquisitionParams().max_retreat_m
     d.robot = _Robot(m.q_to)
     assert preview_retreat(d, surface).paths == []  # clear: no retreat
+
+
+class _World:
+    board_T_B = DEFAULT_LAYOUT.board_T_B
+
+
+class _Stored:
+    from echogui.core.planning import NOMINAL_T_C_L as T_C_L
+
+
+def test_the_calibration_tour_preview_is_the_tour_the_capture_plans():
+    """Before a calibration: every transfer of the fast plan's tour from where the robot is, each
+    approved by the gate, one continuous path of the arm through the planned poses; the quick
+    check's 4 poses likewise."""
+    from echogui.workflow.calibrate import planned_check_poses, planned_poses, preview_calibration
+
+    d = _Devices()
+    d.world = _World()
+    pv = preview_calibration(d)
+    st = d.robot.state()
+    poses, _plan = planned_poses(d, st.T_B_C, q_now=st.q)
+    assert pv.approved and not pv.reasons and pv.poses == len(poses) >= 7
+    assert np.allclose(pv.paths[0].q_path[0], d.robot.q, atol=1e-6)
+    for a, b in zip(pv.paths, pv.paths[1:]):
+        assert np.allclose(a.q_path[-1], b.q_path[0], atol=1e-4)
+    tour = motion.plan_calibration_tour(d.envelope, st.T_B_C, st.q, poses)
+    assert len(pv.motions) == sum(len(ms) for ms in tour)
+    ends = [kin.fk(p.q_path[-1], kin.tcp_transform()) for p in pv.paths]
+    for T in poses:  # every planned pose is where a motion of the preview ends
+        assert min(np.linalg.norm(E[:3, 3] - T[:3, 3]) for E in ends) < 1e-4
+    assert pv.paths[-1].label == f"to pose {len(poses)}"
+    assert "Calibration tour" in pv.summary("Calibration tour") and "green" in pv.summary("x")
+    check = preview_calibration(d, stored=_Stored())
+    assert check.approved and check.poses == len(planned_check_poses(d, _Stored(), st.T_B_C)) == 4
+    assert check.paths[-1].label == "to check pose 4"
+
+
+def test_a_tour_pose_outside_the_envelope_is_drawn_red_with_the_reason():
+    from echogui.workflow.preview import preview_tour
+
+    d = _Devices()
+    st = d.robot.state()
+    good = np.array(st.T_B_C, float)
+    good[:3, 3] += [0.05, -0.05, -0.05]
+    bad = good.copy()
+    bad[2, 3] = DEFAULT_LAYOUT.T_B_bed[2, 3] - 0.3  # under the bed
+    bad[:3, 3] += [-0.5, 0.0, 0.0]
+    pv = preview_tour(d, st.T_B_C, st.q, np.stack([good, bad]))
+    assert not pv.approved and pv.reasons and pv.reasons[0].startswith("pose 2")
+    assert [p.approved for p in pv.paths][-1] is False and any(p.approved for p in pv.paths)
+    assert "REFUSED" in pv.summary("Calibration tour")

@@ -22,6 +22,7 @@ from echogui.devices.capture import calibrate_capture
 from echogui.workflow.connect import DeviceSet
 from echogui.workflow.control import Progress, StopToken, no_progress
 from echogui.workflow.move import clear_of_the_body
+from echogui.workflow.preview import MotionPreview, preview_retreat, preview_tour
 
 
 @dataclass
@@ -63,6 +64,26 @@ def fast_plan(board_T_B: np.ndarray, T_B_C_now: np.ndarray | None, schedule: Sch
                             transfer=transfer, revolutions=int(params.revolutions_per_pose))
 
 
+def planned_poses(devices: DeviceSet, T_B_C_now: np.ndarray, n_poses: int | None = None,
+                  params: AcquisitionParams = AcquisitionParams(), schedule: ScheduleParams = ScheduleParams(),
+                  q_now: np.ndarray | None = None) -> tuple[np.ndarray, CalibrationPlan | None]:
+    """The calibration's poses from T_B_C_now (joints q_now when the robot stands there): the
+    fast plan's (and the plan, for its schedule) with `n_poses=None`, else the fixed set's."""
+    # the simulated world says where it put the board; on hardware the work cell's layout does
+    board = devices.world.board_T_B
+    if n_poses is None:
+        plan = fast_plan(board, T_B_C_now, schedule, q_now, params)
+        return plan.poses, plan
+    return plan_poses(board, T_B_C_now, n_poses), None
+
+
+def planned_check_poses(devices: DeviceSet, stored: CalibrationResult, T_B_C_now: np.ndarray,
+                        check: CheckParams = CheckParams()) -> np.ndarray:
+    """The quick check's poses over the board, in tour order from T_B_C_now."""
+    poses = check_poses(devices.world.board_T_B, np.asarray(stored.T_C_L, float), T_B_C_now, check)
+    return poses[calibration_tour(poses, T_B_C_now)]
+
+
 def _start_pose(devices: DeviceSet, surface_points, params, retreat, T_B_C_now, progress, stop) -> np.ndarray:
     if clear_of_the_body(devices, surface_points, params=params, allow_retreat=retreat, progress=progress,
                          stop=stop) > 0 or T_B_C_now is None:
@@ -85,17 +106,10 @@ def calibrate(devices: DeviceSet, session: Session, *, params: AcquisitionParams
     set of that many poses at `params.revolutions_per_pose` each (the paper's protocol)."""
     T_B_C_now = _start_pose(devices, surface_points, params, retreat, T_B_C_now, progress, stop)
     progress("planning the poses", 0.0)
-    # the simulated world says where it put the board; on hardware the work cell's layout does
-    board = devices.world.board_T_B
-    sched = None
-    if n_poses is None:
-        st = devices.robot.state()
-        q_now = np.asarray(st.q, float) if np.allclose(st.T_B_C, T_B_C_now, atol=1e-3) else None
-        plan = fast_plan(board, T_B_C_now, schedule, q_now, params)
-        poses = plan.poses
-        sched = CalibrationSchedule(plan, np.asarray(board, float), schedule)
-    else:
-        poses = plan_poses(board, T_B_C_now, n_poses)
+    st = devices.robot.state()
+    q_now = np.asarray(st.q, float) if np.allclose(st.T_B_C, T_B_C_now, atol=1e-3) else None
+    poses, plan = planned_poses(devices, T_B_C_now, n_poses, params, schedule, q_now)
+    sched = None if plan is None else CalibrationSchedule(plan, np.asarray(devices.world.board_T_B, float), schedule)
     diversity = check_pose_diversity(poses)
     capture = calibrate_capture(devices.robot, devices.lidar, devices.envelope, poses, session, progress, stop,
                                 params=params, schedule=sched)
@@ -122,8 +136,7 @@ def check_stored(devices: DeviceSet, session: Session | None, stored: Calibratio
     T_B_C_now = _start_pose(devices, surface_points, params, retreat, T_B_C_now, progress, stop)
     progress("planning the check poses", 0.0)
     T_C_L = np.asarray(stored.T_C_L, float)
-    poses = check_poses(devices.world.board_T_B, T_C_L, T_B_C_now, check)
-    poses = poses[calibration_tour(poses, T_B_C_now)]
+    poses = planned_check_poses(devices, stored, T_B_C_now, check)
     p = dataclasses.replace(params, revolutions_per_pose=check.revolutions)
     capture = calibrate_capture(devices.robot, devices.lidar, devices.envelope, poses, session, progress, stop,
                                 params=p, purpose="check")
@@ -132,6 +145,29 @@ def check_stored(devices: DeviceSet, session: Session | None, stored: Calibratio
     if session is not None:
         session.save_calibration_check(result.to_json())
     return CheckRun(result, capture, board_points_B(capture, T_C_L))
+
+
+def preview_calibration(devices: DeviceSet, *, stored: CalibrationResult | None = None, n_poses: int | None = None,
+                        params: AcquisitionParams = AcquisitionParams(), schedule: ScheduleParams = ScheduleParams(),
+                        check: CheckParams = CheckParams(), surface_points: np.ndarray | None = None) -> MotionPreview:
+    """The tour `calibrate` (or, with `stored`, `check_stored`) would make from where the robot
+    is now, before it moves: the retreat first when the probe is near the body, then each
+    transfer between the poses, with the gate's verdicts (`workflow.preview.preview_tour`; the
+    fast plan's whole tour, though its schedule may end it sooner). Nothing moves."""
+    st = devices.robot.state()
+    retreat = preview_retreat(devices, surface_points, params)
+    if not retreat.approved:
+        return retreat
+    T, q = np.asarray(st.T_B_C, float), np.asarray(st.q, float)
+    if retreat.motions:
+        T, q = np.asarray(retreat.motions[-1].T_to, float), np.asarray(retreat.motions[-1].q_to, float)
+    if stored is not None:
+        poses, label = planned_check_poses(devices, stored, T, check), "check pose"
+    else:
+        poses, label = planned_poses(devices, T, n_poses, params, schedule, q)[0], "pose"
+    tour = preview_tour(devices, T, q, poses, params, label)
+    return MotionPreview(retreat.paths + tour.paths, tour.approved, tour.reasons, retreat.motions + tour.motions,
+                         poses=tour.poses)
 
 
 def _sector_points_B(capture: dict, T_C_L: np.ndarray, select) -> np.ndarray:

@@ -1,5 +1,6 @@
-"""A motion before it moves: the joint paths of what is planned, each with the gate's verdict,
-for the 3D view to draw as the arm's swept envelope (`drawing.robot.swept_envelope`) while the
+"""A motion before it moves: the joint paths of what is planned (the move to the pose, the
+retreat, the sweeps with their transfers, a calibration or quick-check tour), each with the
+gate's verdict, for the 3D view to draw as the arm's swept envelope (`drawing.robot.swept_envelope`) while the
 operator decides. Approved motions carry the joint path the gate checked (`q_path`); a
 refused one is drawn along its straight TCP line, as far as the arm reaches it."""
 
@@ -36,6 +37,15 @@ class MotionPreview:
     approved: bool  # every motion approved: the plan may run
     reasons: list[str] = field(default_factory=list)  # the gate's, when it refused
     motions: list[ApprovedMotion] = field(default_factory=list)
+    poses: int = 0  # a tour's: how many poses it visits
+
+    def summary(self, what: str) -> str:
+        """One line for the operator: what the plan does, how long, the gate's verdict."""
+        size = f"{self.poses} poses, " if self.poses else ""
+        if self.approved:
+            return (f"{what}: {size}{len(self.motions)} motions, about {self.duration_s:.0f} s, all inside the "
+                    "safety envelope (green in the 3D view)")
+        return f"{what}: {size}REFUSED (red in the 3D view): " + "; ".join(self.reasons)
 
     @property
     def duration_s(self) -> float:
@@ -99,6 +109,39 @@ def preview_retreat(devices: DeviceSet, surface_points: np.ndarray | None,
     if m is None:
         return MotionPreview([], True)
     return MotionPreview(approved_paths([m], "retreat"), True, [], [m])
+
+
+def preview_tour(devices: DeviceSet, T_from: np.ndarray, q_from: np.ndarray, poses: np.ndarray,
+                 params: AcquisitionParams = AcquisitionParams(), label: str = "pose") -> MotionPreview:
+    """A tour of poses (the calibration's, the quick check's) as the capture plans it
+    (`devices.motion.plan_calibration_tour`), each transfer with the gate's verdict. A pose
+    outside the envelope, or a hop the gate approves no path for: the tour drawn hop by hop
+    as far as it is approved, the refused hop along its straight line in red."""
+    poses = np.asarray(poses, float)
+    env = devices.envelope
+    reasons = [f"{label} {k + 1}: {'; '.join(v.reasons)}" for k, v in enumerate(env.check_pose(T) for T in poses)
+               if not v.ok]
+    if not reasons:
+        try:
+            tour = motion.plan_calibration_tour(env, T_from, q_from, poses, params)
+        except PlanRefused as exc:
+            reasons = list(exc.reasons) or [str(exc)]
+        else:
+            paths = [p for k, ms in enumerate(tour) for p in approved_paths(list(ms), f"to {label} {k + 1}")]
+            return MotionPreview(paths, True, [], [m for ms in tour for m in ms], poses=len(poses))
+    paths, motions = [], []
+    T, q = np.asarray(T_from, float), np.asarray(q_from, float)
+    for k, P in enumerate(poses):
+        try:
+            ms = motion.plan_transfer(env, T, q, P, params)
+        except PlanRefused:
+            paths.append(refused_path(T, P, q, f"to {label} {k + 1}"))
+            break
+        paths += approved_paths(ms, f"to {label} {k + 1}")
+        motions += ms
+        if ms:
+            T, q = np.asarray(ms[-1].T_to, float), np.asarray(ms[-1].q_to, float)
+    return MotionPreview(paths, False, reasons, motions, poses=len(poses))
 
 
 def preview_sweeps(devices: DeviceSet, planned, params: AcquisitionParams = AcquisitionParams()) -> MotionPreview:

@@ -7,13 +7,14 @@ from pathlib import Path
 
 import numpy as np
 from PySide6.QtCore import Slot
-from PySide6.QtWidgets import QCheckBox, QHBoxLayout, QProgressBar, QPushButton
+from PySide6.QtWidgets import QCheckBox, QComboBox, QHBoxLayout, QLabel, QProgressBar, QPushButton
 
 from echogui.core.calibration import CalibrationResult, DiversityReport, load_calibration
 from echogui.core.planning import DEFAULT_LAYOUT
 from echogui.gui.workers import Step
+from echogui.drawing.robot import PLAN_VIEW, plan_view
 from echogui.workflow.calibrate import (CalibrationRun, CheckRun, board_points_B, calibrate, check_stored,
-                                       set_aside_points_B)
+                                       preview_calibration, set_aside_points_B)
 from echogui.workflow.report import calibration_age_text, calibration_report_lines, stored_rms_text
 from echogui.gui.pages.base import Page, wrapped_label
 from echogui.gui.plots import CalibrationPlots
@@ -45,6 +46,18 @@ class CalibratePage(Page):
         self.layout_.addLayout(row)
         self.last_label = wrapped_label()
         self.layout_.addWidget(self.last_label)
+        # the tours before they run: the arm's swept envelope in the 3D view, coloured by the gate
+        tour_row = QHBoxLayout()
+        tour_row.addWidget(QLabel("3D view shows:"))
+        self.tour_choice = QComboBox()
+        self.tour_choice.addItems(["the calibration tour", "the quick check's tour"])
+        self.tour_choice.setToolTip("Which planned tour the 3D view draws (green: approved by the safety gate)")
+        tour_row.addWidget(self.tour_choice)
+        tour_row.addStretch(1)
+        self.layout_.addLayout(tour_row)
+        self.tour_label = wrapped_label("Tours not planned yet (connect first).")
+        self.layout_.addWidget(self.tour_label)
+        self.tours: dict = {}  # "calibration" / "check" -> workflow.preview.MotionPreview
         self.check_label = wrapped_label()  # the quick check's verdict
         self.layout_.addWidget(self.check_label)
         self.progress = QProgressBar()
@@ -68,6 +81,13 @@ class CalibratePage(Page):
                                    cancelled=self._on_cancelled)
         self._check_runner = self.runner("check", progress=self._on_progress, finished=self._on_checked,
                                          failed=self._on_check_failed, cancelled=self._on_cancelled)
+        self._tour_runner = self.runner("tours", finished=self._on_tours, failed=self._on_tours_failed)
+        self.tour_choice.currentIndexChanged.connect(lambda _i: self.show_tour())
+        self.tour_choice.activated.connect(lambda _i: setattr(self, "_chosen", True))
+        self._deferred = None  # a start asked for while the tours were being planned: after them
+        for r in (self._runner, self._check_runner):
+            r.done.connect(self.plan_tours)  # the robot moved: the tours from where it is now
+        controller.devices_changed.connect(self.plan_tours)
         self.last_check = None  # the quick check's verdict (core.calibration_check.CalibrationCheck)
         self.check_button.clicked.connect(self.start_check)
         self.run_button.clicked.connect(self.start)
@@ -107,6 +127,86 @@ class CalibratePage(Page):
             d = self.controller.devices
             c = (d.layout if d is not None else DEFAULT_LAYOUT).board_T_B[:3, 3]
             self.viewport.focus_on(np.vstack([c, c + [0.0, 0.0, 0.35]]), radius_m=0.55)
+        self.plan_tours()
+
+    # --- the tours before they run ---------------------------------------------------------
+    def _stored_for_check(self) -> CalibrationResult | None:
+        last = self.controller.settings.last_calibration
+        if not last or not Path(last).is_file():
+            return None
+        try:
+            return load_calibration(last)
+        except Exception:  # said when the operator asks for the check
+            return None
+
+    @property
+    def busy(self) -> bool:
+        # planning the tours does not hold the buttons: a start waits for the drawing instead
+        return any(r.running for r in self._runners if r is not self._tour_runner)
+
+    def _after_tours(self, start) -> bool:
+        """True (and `start` called once the tours are drawn) while they are being planned."""
+        if self._tour_runner.running:
+            self._deferred = start
+            self.progress_label.setText("Drawing the planned tour first…")
+            return True
+        return False
+
+    def _run_deferred(self) -> None:
+        start, self._deferred = self._deferred, None
+        if start is not None:
+            start()
+
+    @Slot()
+    def plan_tours(self, *_) -> None:
+        """Plan the calibration's tour and (with a stored calibration) the quick check's from
+        where the robot is, in a worker, and draw the chosen one before anything moves."""
+        c = self.controller
+        if not c.connected or self.busy:
+            return
+        devices, params, surface = c.devices, c.settings.acquisition_params(), c.surface_points()
+        stored = self._stored_for_check()
+        self.tour_label.setText("Planning the tours…")
+
+        def plan(_ctx):
+            tours = {"calibration": preview_calibration(devices, params=params, surface_points=surface)}
+            if stored is not None:
+                tours["check"] = preview_calibration(devices, stored=stored, params=params, surface_points=surface)
+            return tours
+
+        self._tour_runner.start(plan)
+
+    @Slot(object)
+    def _on_tours(self, tours: dict) -> None:
+        self.tours = tours
+        lines = [tours["calibration"].summary("Calibration tour")]
+        if "check" in tours:
+            lines.append(tours["check"].summary("Quick check's tour"))
+            if self.controller.calibration is None and self.tour_choice.currentIndex() == 0 and not self._chosen:
+                self.tour_choice.setCurrentIndex(1)  # the check is what the operator does first
+        self.tour_label.setText("<br>".join(lines))
+        self.show_tour()
+        self._refresh()
+        self._run_deferred()
+
+    _chosen = False  # the operator picked which tour to see: keep it
+
+    def show_tour(self) -> None:
+        key = "check" if self.tour_choice.currentIndex() == 1 else "calibration"
+        preview = self.tours.get(key)
+        if self.viewport is None or preview is None:
+            return
+        self.viewport.show_motion_plan(preview.paths)
+        self.viewport.set_visible("plan", True)
+        if preview.paths:
+            show, radius = plan_view(preview.paths)
+            self.viewport.focus_on(show, radius_m=radius, direction=PLAN_VIEW)
+
+    @Slot(str)
+    def _on_tours_failed(self, message: str) -> None:
+        self.tours = {}
+        self.tour_label.setText(f"The tours could not be planned: {message}")
+        self._run_deferred()  # the capture plans its tour again and refuses it, with nothing moved
 
     @Slot()
     def _show_current(self) -> None:
@@ -140,7 +240,7 @@ class CalibratePage(Page):
     @Slot()
     def start(self) -> None:
         c = self.controller
-        if not c.connected or self.busy or self.retreat_box is not None:
+        if not c.connected or self.busy or self.retreat_box is not None or self._after_tours(self.start):
             return
         self.start_clear_of_the_body("the calibration", self._start)
 
@@ -171,6 +271,7 @@ class CalibratePage(Page):
             return
         self.plots.clear()
         self.report.setText("")
+        self.tour_choice.setCurrentIndex(0)  # the tour about to run, in view
         self._runner.start(Step(calibrate, self.controller.devices, session, **self._motion_args(retreat)))
         self._refresh()
 
@@ -225,7 +326,7 @@ class CalibratePage(Page):
     @Slot()
     def start_check(self) -> None:
         c = self.controller
-        if not c.connected or self.busy or self.retreat_box is not None:
+        if not c.connected or self.busy or self.retreat_box is not None or self._after_tours(self.start_check):
             return
         try:
             self._stored = load_calibration(c.settings.last_calibration)
@@ -239,6 +340,7 @@ class CalibratePage(Page):
         if session is None:
             return
         self.check_label.setText("")
+        self.tour_choice.setCurrentIndex(1)
         self._check_runner.start(Step(check_stored, self.controller.devices, session, self._stored,
                                       **self._motion_args(retreat)))
         self._refresh()
