@@ -23,11 +23,13 @@ def test_exam_on_the_simulated_world_writes_a_session_the_app_opens(window, qtbo
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "QT_QPA_PLATFORM")}
     env["PYTHONPATH"] = str(SRC) + os.pathsep + env.get("PYTHONPATH", "")
     # 5 LiDAR revolutions at the first calibration pose (then as the noise needs), as the GUI flow test does.
-    # A widened patient (right arm 50° abducted, 7.5 cm off-centre, breathing: test_flow.py's).
+    # A widened patient (right arm 50° abducted, 7.5 cm off-centre, breathing: test_flow.py's),
+    # a first look before the sweeps.
     # Its live captures differ run to run (real-time timing) and put the predicted error at
     # 9-11 mm, around the 11 mm bound: either outcome is legitimate and each is checked.
     r = subprocess.run([sys.executable, "-m", "echogui", "exam", "--profile", "simulated", "-o", str(out),
-                        "--revolutions", "5", "--population", "tune:8:1"], env=env, capture_output=True, text=True,
+                        "--revolutions", "5", "--population", "tune:8:1", "--first-look"], env=env, capture_output=True,
+                       text=True,
                        timeout=840)
     assert r.returncode in (0, 3), r.stderr[-3000:]
     pose = json.loads((out / "pose.json").read_text())
@@ -42,6 +44,10 @@ def test_exam_on_the_simulated_world_writes_a_session_the_app_opens(window, qtbo
     manifest = json.loads((out / "session.json").read_text())
     assert manifest["files"]["sweeps"]["complete"] is True
     assert {"calibration_capture", "calibration", "sweeps", "raw_cloud", "clean_cloud", "pose"} <= set(manifest["files"])
+    # the first look before the sweeps (--first-look): its pass, what it found, the sweeps over it
+    assert "echogui exam: first look: sweep 1/1" in stages and manifest["files"]["first_look"]["found"] is True
+    assert any(s.startswith("echogui exam: Sweeps over the chest") and "first look found" in s for s in stages), stages
+    assert {"first_look", "first_look_capture"} <= set(manifest["files"])
     assert "Qt" not in r.stderr and "Traceback" not in r.stderr
     from echogui.core.registration.params import OursParams
 
