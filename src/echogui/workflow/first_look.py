@@ -24,6 +24,7 @@ from echogui.workflow.move import clear_of_the_body
 from echogui.workflow.sweeps import FoundChest, PlannedSweeps, gate_paths
 
 DEFAULT_SWEEPS = "the default sweeps over the bed's chest envelope"
+_LOOK = ReconstructionParams(max_gap_fraction=1.0)
 
 
 def look_params(params: AcquisitionParams = AcquisitionParams()) -> AcquisitionParams:
@@ -80,7 +81,9 @@ def run_first_look(devices: DeviceSet, session: Session | None, plan: PlannedSwe
                        "T_end": np.asarray(plan.paths[0].T_end).tolist(), "speed_m_s": plan.paths[0].speed_m_s}}
     chest, why, points = None, "", np.empty((0, 3))
     try:
-        points = np.asarray(reconstruct(arrays, np.asarray(T_C_L, float), ReconstructionParams()).points)
+        # the trunk's extent needs no exactness: samples in a gap of the robot stream (a loaded
+        # host) are dropped, never the look (too few left: chest_from_look says so)
+        points = np.asarray(reconstruct(arrays, np.asarray(T_C_L, float), _LOOK).points)
         seen = fl.seen_range_P(points, devices.layout)
         record["seen_P_m"] = list(seen)
         region, info = fl.chest_from_look(points, devices.layout, T_C_L, seen_P_m=seen)
