@@ -3,6 +3,7 @@
     python tools/screenshots.py [--out docs/screenshots] [--offline]
     python tools/screenshots.py --calibration-check [--out docs/screenshots/calibration-check]
     python tools/screenshots.py --clutter   # only 20-calibrate-clutter-set-aside, 21-estimate-denoised-surface
+    python tools/screenshots.py --first-look  # the calibration tours drawn, the first look (docs/screenshots/first-look)
 
 Re-runs itself under xvfb-run when there is no X display (the 3D view needs one).
 Live mode (default): the real bedside flow on the simulated world — Connect, the fast
@@ -385,16 +386,64 @@ def run_calibration_check(sh: Shooter) -> None:
     sh.shot("sweeps-planned-bedside-speed")
 
 
+def run_first_look(sh: Shooter, tmp: Path) -> None:
+    """Issue 14's two parts: the Calibrate page's tours drawn before they run (the calibration's
+    and the quick check's), and the Sweeps page's first look on a patient lying 13 cm toward
+    the feet (tune:0:0): the pass planned and drawn, its confirmation, what it found and the
+    sweeps over it."""
+    w = sh.window
+    c, wz = w.controller, w.wizard
+    w.settings.phantom = "tune:0:0"
+    w.settings.last_calibration = str(offline_calibration(tmp))
+    w.apply_settings(w.settings)
+    w.pages["connect"].connect_button.click()
+    sh.wait(lambda: c.connected or "connect" in c.failures, 90, "connect")
+    if not c.connected:
+        raise RuntimeError(f"connect failed: {c.failures}")
+    wz.next()
+    cal = w.pages["calibrate"]
+    cal.board_placed.setChecked(True)
+    sh.wait(lambda: cal.tours and not cal._tour_runner.running, 120, "the tours")
+    cal.tour_choice.setCurrentIndex(0)
+    sh.pump(0.5)
+    sh.shot("calibrate-tour-planned")
+    cal.tour_choice.setCurrentIndex(1)
+    sh.pump(0.5)
+    sh.shot("calibrate-check-tour-planned")
+    cal.last_check = None
+    cal.check_button.click()
+    sh.wait(lambda: not cal.busy and cal.last_check is not None, 120, "quick check")
+    for box in list(w.error_boxes):
+        box.done(0)
+    if c.calibration is None:
+        cal.reuse_button.click()
+    wz.go_to("sweeps")
+    sw = w.pages["sweeps"]
+    sh.shot("sweeps-before-first-look")
+    sw.look_button.click()
+    sh.wait(lambda: sw.look_box is not None or not sw.busy and "First look:" in sw.verdict.text(), 60, "look plan")
+    sh.shot("sweeps-first-look-confirm", screen=True)
+    if sw.look_box is None:
+        raise RuntimeError(f"the first look was refused: {sw.verdict.text()}")
+    sw.look_confirm_button.click()
+    sh.wait(lambda: sw.look is not None or "sweeps" in c.failures, 120, "first look")
+    sh.wait(lambda: sw.plan is not None or not sw.busy, 60, "sweep plan")
+    sh.shot("sweeps-first-look-found")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default=None, help="default docs/screenshots (docs/screenshots/calibration-check)")
     p.add_argument("--offline", action="store_true", help="no simulated world: open a simulated session")
     p.add_argument("--calibration-check", action="store_true", help="only the fast calibration and its quick check")
+    p.add_argument("--first-look", action="store_true",
+                   help="only the calibration tours drawn and the Sweeps page's first look (docs/screenshots/first-look)")
     p.add_argument("--clutter", action="store_true",
                    help="only the calibration with clutter set aside and the denoised surface (offline)")
     args = p.parse_args(argv)
     reexec_under_xvfb()
-    out = Path(args.out or (REPO / "docs" / "screenshots" / ("calibration-check" if args.calibration_check else "")))
+    sub = "calibration-check" if args.calibration_check else "first-look" if args.first_look else ""
+    out = Path(args.out or (REPO / "docs" / "screenshots" / sub))
     out.mkdir(parents=True, exist_ok=True)
     for old in out.glob("*.png"):
         if not args.clutter:
@@ -422,6 +471,9 @@ def main(argv=None) -> int:
             return 0
         if args.clutter:
             run_clutter(sh, tmp)
+            return 0
+        if args.first_look:
+            run_first_look(sh, tmp)
             return 0
         if not args.offline:
             run_live(sh, tmp)

@@ -14,14 +14,16 @@ from echogui.workflow.sweeps import FoundChest, PlannedSweeps, SweepRun, chest_f
 from echogui.gui.pages.base import Page, ThrottledText, wrapped_label
 
 ENVELOPE_TEXT = ("Sweeps over the bed's chest envelope. Before a first examination, First look… finds this "
-                 "patient's chest with one fast high pass along the bed (about 5 s of robot time).")
+                 "patient's chest with one fast high pass along the bed (a 2.6 s pass, plus the move to it).")
 
 class SweepsPage(Page):
     step = "sweeps"
     title = "Sweeps"
     help_text = ("Plan the two linear sweeps over the left chest at the clearance d_safe. Both paths are "
                  "checked by the safety envelope and shown in the 3D view (green: approved, red: refused) "
-                 "before anything moves. Abort at any time: what was captured is kept.")
+                 "before anything moves. Abort at any time: what was captured is kept. Before a first "
+                 "examination, First look… finds where this patient's chest lies (one fast pass high above the "
+                 "bed) and the sweeps cover it; Chest envelope skips it.")
 
     def __init__(self, controller, viewport=None, parent=None):
         super().__init__(controller, viewport, parent)
