@@ -194,3 +194,27 @@ def test_a_tour_pose_outside_the_envelope_is_drawn_red_with_the_reason():
     assert not pv.approved and pv.reasons and pv.reasons[0].startswith("pose 2")
     assert [p.approved for p in pv.paths][-1] is False and any(p.approved for p in pv.paths)
     assert "REFUSED" in pv.summary("Calibration tour")
+
+
+def test_the_run_reuses_the_previewed_tour_only_while_nothing_changed():
+    """calibrate / check_stored run the tour the operator saw (not planned again) when the robot
+    stands where the preview started and the choices are the same; else they plan afresh."""
+    import dataclasses
+
+    from echogui.devices.acquisition import AcquisitionParams
+    from echogui.workflow.calibrate import _reused, preview_calibration
+
+    d = _Devices()
+    d.world = _World()
+    pv = preview_calibration(d)
+    r = _reused(pv, d, None, AcquisitionParams())
+    assert r is not None and len(r["tour"]) == len(r["poses"]) == pv.poses and r["cal_plan"] is not None
+    assert _reused(pv, d, 20, AcquisitionParams()) is None  # the fixed 20-pose set was asked for
+    assert _reused(pv, d, None, dataclasses.replace(AcquisitionParams(), move_speed_m_s=0.1)) is None
+    check = preview_calibration(d, stored=_Stored())
+    assert _reused(check, d, "check", AcquisitionParams(), _Stored.T_C_L) is not None
+    assert _reused(check, d, "check", AcquisitionParams(), _Stored.T_C_L + 0.01) is None  # another calibration
+    q = np.asarray(d.robot.q, float).copy()
+    q[0] += 0.05
+    d.robot = _Robot(q)  # the robot moved since
+    assert _reused(pv, d, None, AcquisitionParams()) is None

@@ -115,7 +115,7 @@ def _held_pose(robot: Robot, t0: float, t1: float, params: AcquisitionParams, k:
 def calibrate_capture(robot: Robot, lidar: Lidar, envelope: SafetyEnvelope, poses: np.ndarray, session=None,
                       progress: ProgressFn | None = None, stop: threading.Event | None = None,
                       params: AcquisitionParams = AcquisitionParams(), schedule=None,
-                      purpose: str = "calibration") -> dict:
+                      purpose: str = "calibration", tour: list | None = None) -> dict:
     """Visit the K calibration poses, record `revolutions_per_pose` LiDAR revolutions at
     each, and return the contract calibration capture, saved to the session after every pose.
 
@@ -128,7 +128,9 @@ def calibrate_capture(robot: Robot, lidar: Lidar, envelope: SafetyEnvelope, pose
     records (`revolutions(k)`), shown each recorded pose (`observe`), and asked after each
     whether the capture is `enough()`: then the tour ends there. `purpose="check"`: the quick
     check of a stored calibration (a few poses, no diversity requirement, saved as the
-    session's check capture).
+    session's check capture). `tour`: the transfers `plan_calibration_tour` planned for these
+    poses before (a preview the operator saw): not planned again; a hop whose start is not where
+    the robot stands is planned from there, as always.
     """
     poses = np.asarray(poses, dtype=float)
     if poses.ndim != 3 or poses.shape[1:] != (4, 4) or not np.all(np.isfinite(poses)):
@@ -157,7 +159,8 @@ def calibrate_capture(robot: Robot, lidar: Lidar, envelope: SafetyEnvelope, pose
     notify(progress, "planning the tour", 0.0)
     try:
         st = robot.state()
-        tour = plan_calibration_tour(envelope, st.T_B_C, st.q, poses, params)
+        if tour is None or len(tour) != len(poses):
+            tour = plan_calibration_tour(envelope, st.T_B_C, st.q, poses, params)
     except PlanRefused as exc:
         raise PlanRefused(f"the calibration tour is refused before moving: {exc}", exc.reasons) from exc
     except Exception as exc:

@@ -94,7 +94,8 @@ def _start_pose(devices: DeviceSet, surface_points, params, retreat, T_B_C_now, 
 def calibrate(devices: DeviceSet, session: Session, *, params: AcquisitionParams = AcquisitionParams(),
               n_poses: int | None = None, T_B_C_now: np.ndarray | None = None, retreat: bool = False,
               surface_points: np.ndarray | None = None, schedule: ScheduleParams = ScheduleParams(),
-              progress: Progress = no_progress, stop: StopToken | None = None) -> CalibrationRun:
+              progress: Progress = no_progress, stop: StopToken | None = None,
+              preview: MotionPreview | None = None) -> CalibrationRun:
     """The whole calibration. Near the patient it first retreats along the probe axis, if
     `retreat` (the operator confirmed it; `surface_points` is what the retreat is checked
     against). The capture is saved to `session` as it happens; the result is not (the operator
@@ -103,16 +104,22 @@ def calibrate(devices: DeviceSet, session: Session, *, params: AcquisitionParams
     `n_poses=None` (the default): the fast plan, poses chosen for information per second and
     the capture ended when the predicted sigma at the measured noise meets `schedule`'s
     targets, revolutions a pose from the measured line noise. An integer: the fixed D-optimal
-    set of that many poses at `params.revolutions_per_pose` each (the paper's protocol)."""
+    set of that many poses at `params.revolutions_per_pose` each (the paper's protocol). `preview`: the `preview_calibration` the
+    operator saw; its poses and tour are run as planned when the robot has not moved since and
+    nothing else differs (else planned again)."""
     T_B_C_now = _start_pose(devices, surface_points, params, retreat, T_B_C_now, progress, stop)
     progress("planning the poses", 0.0)
     st = devices.robot.state()
     q_now = np.asarray(st.q, float) if np.allclose(st.T_B_C, T_B_C_now, atol=1e-3) else None
-    poses, plan = planned_poses(devices, T_B_C_now, n_poses, params, schedule, q_now)
+    reuse = _reused(preview, devices, n_poses, params) if schedule == ScheduleParams() else None
+    if reuse is not None:
+        poses, plan, tour = reuse["poses"], reuse["cal_plan"], reuse["tour"]
+    else:
+        (poses, plan), tour = planned_poses(devices, T_B_C_now, n_poses, params, schedule, q_now), None
     sched = None if plan is None else CalibrationSchedule(plan, np.asarray(devices.world.board_T_B, float), schedule)
     diversity = check_pose_diversity(poses)
     capture = calibrate_capture(devices.robot, devices.lidar, devices.envelope, poses, session, progress, stop,
-                                params=params, schedule=sched)
+                                params=params, schedule=sched, tour=tour)
     progress("solving", 1.0)
     done = None if sched is None else sched.last_solution
     # the schedule solved this very capture when it stopped it: the same input, the same result
@@ -128,7 +135,7 @@ def check_stored(devices: DeviceSet, session: Session | None, stored: Calibratio
                  params: AcquisitionParams = AcquisitionParams(), check: CheckParams = CheckParams(),
                  T_B_C_now: np.ndarray | None = None, retreat: bool = False,
                  surface_points: np.ndarray | None = None, progress: Progress = no_progress,
-                 stop: StopToken | None = None) -> CheckRun:
+                 stop: StopToken | None = None, preview: MotionPreview | None = None) -> CheckRun:
     """The quick check of a stored calibration (core.calibration_check): `check.n_poses`
     poses over the board at `check.revolutions` each, every move gated, the capture and the
     verdict saved to `session`. The caller reuses `stored` when `run.check.passed`, and
@@ -136,10 +143,11 @@ def check_stored(devices: DeviceSet, session: Session | None, stored: Calibratio
     T_B_C_now = _start_pose(devices, surface_points, params, retreat, T_B_C_now, progress, stop)
     progress("planning the check poses", 0.0)
     T_C_L = np.asarray(stored.T_C_L, float)
-    poses = planned_check_poses(devices, stored, T_B_C_now, check)
+    reuse = _reused(preview, devices, "check", params, T_C_L) if check == CheckParams() else None
+    poses = reuse["poses"] if reuse is not None else planned_check_poses(devices, stored, T_B_C_now, check)
     p = dataclasses.replace(params, revolutions_per_pose=check.revolutions)
     capture = calibrate_capture(devices.robot, devices.lidar, devices.envelope, poses, session, progress, stop,
-                                params=p, purpose="check")
+                                params=p, purpose="check", tour=None if reuse is None else reuse["tour"])
     progress("checking", 1.0)
     result = check_calibration(capture, stored, check)
     if session is not None:
@@ -161,13 +169,41 @@ def preview_calibration(devices: DeviceSet, *, stored: CalibrationResult | None 
     T, q = np.asarray(st.T_B_C, float), np.asarray(st.q, float)
     if retreat.motions:
         T, q = np.asarray(retreat.motions[-1].T_to, float), np.asarray(retreat.motions[-1].q_to, float)
+    plan = None
     if stored is not None:
         poses, label = planned_check_poses(devices, stored, T, check), "check pose"
     else:
-        poses, label = planned_poses(devices, T, n_poses, params, schedule, q)[0], "pose"
+        (poses, plan), label = planned_poses(devices, T, n_poses, params, schedule, q), "pose"
     tour = preview_tour(devices, T, q, poses, params, label)
+    reuse = None
+    if tour.plan is not None and not retreat.motions:  # after a retreat the run plans from where it ends
+        reuse = {**tour.plan, "what": "check" if stored is not None else n_poses,
+                 "cal_plan": None if stored is not None else plan, "params": params,
+                 "T_C_L": None if stored is None else np.asarray(stored.T_C_L, float)}
     return MotionPreview(retreat.paths + tour.paths, tour.approved, tour.reasons, retreat.motions + tour.motions,
-                         poses=tour.poses)
+                         poses=tour.poses, plan=reuse)
+
+
+def _same(a, b) -> bool:
+    try:
+        return a is b or bool(a == b)
+    except (ValueError, TypeError):  # fields that do not compare as one truth value (arrays)
+        return False
+
+
+def _reused(preview: MotionPreview | None, devices: DeviceSet, what, params: AcquisitionParams,
+            T_C_L: np.ndarray | None = None) -> dict | None:
+    """The previewed tour's plan when the run would plan the same: the same kind of tour with the
+    same parameters (and stored calibration), the robot still where the preview started."""
+    r = None if preview is None else preview.plan
+    if r is None or r["what"] != what or not _same(r["params"], params):
+        return None
+    if T_C_L is not None and (r["T_C_L"] is None or not np.allclose(r["T_C_L"], T_C_L)):
+        return None
+    st = devices.robot.state()
+    if not (np.allclose(st.T_B_C, r["T_from"], atol=1e-3) and np.allclose(st.q, r["q_from"], atol=1e-3)):
+        return None
+    return r
 
 
 def _sector_points_B(capture: dict, T_C_L: np.ndarray, select) -> np.ndarray:

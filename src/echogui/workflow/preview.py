@@ -38,6 +38,7 @@ class MotionPreview:
     reasons: list[str] = field(default_factory=list)  # the gate's, when it refused
     motions: list[ApprovedMotion] = field(default_factory=list)
     poses: int = 0  # a tour's: how many poses it visits
+    plan: dict | None = None  # what the run may reuse instead of planning again (workflow.calibrate)
 
     def summary(self, what: str) -> str:
         """One line for the operator: what the plan does, how long, the gate's verdict."""
@@ -128,7 +129,9 @@ def preview_tour(devices: DeviceSet, T_from: np.ndarray, q_from: np.ndarray, pos
             reasons = list(exc.reasons) or [str(exc)]
         else:
             paths = [p for k, ms in enumerate(tour) for p in approved_paths(list(ms), f"to {label} {k + 1}")]
-            return MotionPreview(paths, True, [], [m for ms in tour for m in ms], poses=len(poses))
+            return MotionPreview(paths, True, [], [m for ms in tour for m in ms], poses=len(poses),
+                                 plan={"poses": poses, "tour": tour, "T_from": np.asarray(T_from, float),
+                                       "q_from": np.asarray(q_from, float)})
     paths, motions = [], []
     T, q = np.asarray(T_from, float), np.asarray(q_from, float)
     for k, P in enumerate(poses):

@@ -272,7 +272,9 @@ class CalibratePage(Page):
         self.plots.clear()
         self.report.setText("")
         self.tour_choice.setCurrentIndex(0)  # the tour about to run, in view
-        self._runner.start(Step(calibrate, self.controller.devices, session, **self._motion_args(retreat)))
+        # the tour drawn is the tour run (not planned again, when the robot has not moved since)
+        self._runner.start(Step(calibrate, self.controller.devices, session, preview=self.tours.get("calibration"),
+                                **self._motion_args(retreat)))
         self._refresh()
 
     @Slot()
@@ -342,7 +344,7 @@ class CalibratePage(Page):
         self.check_label.setText("")
         self.tour_choice.setCurrentIndex(1)
         self._check_runner.start(Step(check_stored, self.controller.devices, session, self._stored,
-                                      **self._motion_args(retreat)))
+                                      preview=self.tours.get("check"), **self._motion_args(retreat)))
         self._refresh()
 
     @Slot(object)
