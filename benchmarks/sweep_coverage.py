@@ -151,7 +151,7 @@ def look_robot_time(env, first_sweep_default, first_sweep_look, params):
 def calibrate_look(args) -> None:
     d_sc, stern, failed = [], [], 0
     for label, opts, _ex in subjects(args):
-        region, info, truth, pts = look(opts, 7)
+        region, info, truth, pts = look(opts, opts.seed or 7)  # a trial's own sensor seed
         sc, xs = true_levels(truth)
         stern.append(sc - xs)
         if region is None:
