@@ -41,11 +41,13 @@ from echogui.core.errors import InputError
 from echogui.core.evaluation import tangential_error
 from echogui.core.geometry import invert_T, transform_points
 from echogui.core.phantoms import list_phantoms, load_phantom, load_template, phantom_landmarks
-from echogui.core.preprocessing import PreprocessParams, preprocess
+from echogui.core.estimate import ESTIMATE_PREPROCESS
+from echogui.core.preprocessing import preprocess
 from echogui.core.probe_pose import probe_pose
 from echogui.core.reconstruction import reconstruct
 from echogui.core.registration import RegistrationParams, register
 from echogui.devices.sim.capture import SimOptions, simulate_sweeps
+from echogui.devices.sim.population import FAMILIES
 
 LAYOUT = planning.DEFAULT_LAYOUT
 
@@ -80,9 +82,10 @@ def sweeps_over(region, speed):
 def examine(opts, seed, paths, templates, exclude, method="ours"):
     arr, truth = simulate_sweeps(with_(opts, seed=seed, paths=paths))
     raw = reconstruct(arr, np.asarray(truth["T_C_L"]))
-    pre = preprocess(np.asarray(raw.points), PreprocessParams())
+    # the estimate's own preprocessing and bed plane, as `echogui estimate` (core.estimate)
+    pre = preprocess(np.asarray(raw.points), ESTIMATE_PREPROCESS)
     reg = register(pre.points, pre.normals, "auto", RegistrationParams(method=method, atlas_exclude=exclude),
-                   templates=templates)
+                   templates=templates, bed_plane=pre.bed_plane)
     pp = probe_pose(pre.points, reg.template_point_B)
     e = float(tangential_error(pp.point_m, pp.normal, np.asarray(truth["pmi_B"])))
     return e, reg, pre, truth
@@ -172,7 +175,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--phantoms", type=int, default=6)
     ap.add_argument("--shift-along-m", default="0", help="comma-separated placements along the bed (+ toward the head)")
-    ap.add_argument("--population", choices=("tune", "validate", "test"))
+    ap.add_argument("--population", choices=FAMILIES)
     ap.add_argument("--subjects", default="0,1,2,3,4")
     ap.add_argument("--speed-m-s", type=float, default=planning.BEDSIDE_SWEEP_SPEED_M_S)
     ap.add_argument("--trials", type=int, default=1)
