@@ -3,7 +3,9 @@
 Requests (info, health, sample rate, configuration, reset) run in the caller's thread while not
 scanning. `start_scan()` hands the port to a reader thread that decodes the stream (standard nodes
 with `protocol.NodeDecoder`, dense capsules with `protocol.CapsuleDecoder`: both vectorised and
-resynchronising), timestamps every sample on the host's
+resynchronising; standard nodes then pass `plausibility.SampleCheck`, which drops the range spikes,
+angle jumps and false revolution starts that the node format's check bits cannot see),
+timestamps every sample on the host's
 `time.monotonic()` clock and queues `SampleBlock`s; `read(timeout_s)` takes them. Failures in the
 thread (port gone, stream stopped) are raised by the next `read()` and shown in `stats()`.
 
@@ -25,6 +27,7 @@ SDK's constant 47 is reported), 1 mm steps, angles interpolated across 40 sample
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import threading
 import time
@@ -36,6 +39,7 @@ from . import protocol as P
 from .errors import (LidarDisconnected, LidarError, LidarHealthError, LidarPortError,
                      LidarPortNotFound, LidarProtocolError, LidarStateError, LidarStreamStopped,
                      LidarTimeout)
+from .plausibility import CheckCounters, SampleCheck, select
 from .ports import find_c1_port
 from .samples import LidarConf, LidarHealth, LidarInfo, LidarStats, SampleBlock
 
@@ -54,13 +58,16 @@ class RPLidarC1:
     `stream_timeout_s`: how long a running stream may stay silent before `LidarStreamStopped`;
     `spinup_timeout_s`: how long the first sample may take after the scan descriptor (the motor
     spins up first).
+    `sample_check`: the plausibility check of standard nodes (`plausibility.SampleCheck`; its
+    thresholds are copied for every scan), or None to emit what the decoder gives.
     """
 
     def __init__(self, port: str | None = None, baudrate: int = 460800, *,
                  timeout_s: float = 1.0, latency_s: float | None = None,
                  stream_timeout_s: float = 1.0, spinup_timeout_s: float = 5.0,
                  reset_wait_s: float = 1.0, max_queued_samples: int = 5000 * 60,
-                 decoder: P.NodeDecoder | None = None):
+                 decoder: P.NodeDecoder | None = None,
+                 sample_check: SampleCheck | None = SampleCheck()):
         self.port = port
         self.baudrate = baudrate
         self.timeout_s = timeout_s
@@ -70,6 +77,7 @@ class RPLidarC1:
         self.reset_wait_s = reset_wait_s
         self.max_queued_samples = max_queued_samples
         self._decoder_template = decoder
+        self._check_template = sample_check
         self._ser: serial.Serial | None = None
         self._rx = bytearray()  # bytes read but not yet consumed (request/answer mode)
         self._thread: threading.Thread | None = None
@@ -444,6 +452,7 @@ class RPLidarC1:
         else:
             dense = {}
             bad_nodes = d.bad_nodes
+        c = self._check.counters if self._check is not None else CheckCounters()
         now = time.monotonic()
         recent = [(t, c) for t, c in list(self._rate_window) if t >= now - 1.0]
         rate = 0.0
@@ -460,7 +469,8 @@ class RPLidarC1:
             rpm=rpm, bytes_received=d.bytes_in, dropped_bytes=d.dropped_bytes,
             bad_nodes=bad_nodes, angle_rejects=d.angle_rejects, resyncs=d.resyncs,
             queue_overflow_samples=self._overflow,
-            error=None if self._error is None else str(self._error), **dense)
+            error=None if self._error is None else str(self._error), implausible_samples=c.dropped,
+            range_spikes=c.range_spikes, angle_jumps=c.angle_jumps, false_starts=c.false_starts, **dense)
 
     # -- the reader thread -----------------------------------------------------------------------
     def _reset_counters(self) -> None:
@@ -470,6 +480,8 @@ class RPLidarC1:
         else:
             self._decoder = P.NodeDecoder() if tpl is None else P.NodeDecoder(
                 tpl.max_step_deg, tpl.max_back_deg, tpl.min_chain)
+        ct = self._check_template
+        self._check = None if self._dense or ct is None else dataclasses.replace(ct, counters=CheckCounters())
         self._samples = 0
         self._start_flags = 0
         self._overflow = 0
@@ -486,8 +498,10 @@ class RPLidarC1:
         unit_bytes = P.CAPSULE_SIZE if self._dense else P.NODE_SIZE
         latency = (1.5 * period + unit_bytes * 10 / self.baudrate) if self.latency_s is None \
             else self.latency_s
-        decoder = self._decoder
-        pending = (lambda: decoder.pending_samples) if self._dense else (lambda: 0)
+        decoder, check = self._decoder, self._check
+        pending = (lambda: decoder.pending_samples) if self._dense else (lambda: check.pending if check else 0)
+        k_next = 0  # index of the next decided sample on the device's sample grid
+        epoch = None
         epochs: deque[tuple[float, float]] = deque()  # (arrival, arrival - k*period), for the min
         t_scan = time.monotonic()
         t_last_sample = None
@@ -505,7 +519,9 @@ class RPLidarC1:
                             "check the USB cable"))
                         return
                 now = time.monotonic()
-                if not data:
+                if not data and check is not None and check.pending and epoch is not None:
+                    data = None  # a pause: decide the held nodes without their successors
+                if not data and data is not None:
                     if t_last_sample is None:
                         if now - t_scan > self.spinup_timeout_s:
                             self._fail(LidarStreamStopped(
@@ -518,18 +534,32 @@ class RPLidarC1:
                             f"{self.stream_timeout_s:.1f} s; motor stalled or link lost)"))
                         return
                     continue
-                nodes = decoder.feed(data)
+                if data is None:
+                    nodes, keep = check.check(P.Nodes.empty(), final=True)
+                else:
+                    nodes = decoder.feed(data)
+                    keep = None
+                    if check is not None:
+                        nodes, keep = check.check(nodes)
+                final = data is None
                 data = b""
                 n = len(nodes)
                 if not n:
                     continue
-                k_last = self._samples + n + pending() - 1
-                epochs.append((now, now - k_last * period))
-                while epochs[0][0] < now - 1.0:
-                    epochs.popleft()
-                epoch = min(e for _, e in epochs)
-                k = np.arange(self._samples, self._samples + n, dtype=np.float64)
+                if not final:
+                    k_last = k_next + n + pending() - 1
+                    epochs.append((now, now - k_last * period))
+                    while epochs[0][0] < now - 1.0:
+                        epochs.popleft()
+                    epoch = min(e for _, e in epochs)
+                k = np.arange(k_next, k_next + n, dtype=np.float64)
+                k_next += n
                 t = epoch + k * period - latency
+                if keep is not None and not keep.all():
+                    nodes, t = select(nodes, keep), t[keep]
+                    n = len(nodes)
+                    if not n:
+                        continue
                 if t[0] <= last_t:
                     # The epoch moved down (a less-delayed arrival): keep time increasing.
                     t = np.maximum(t, last_t + 1e-6 * (1 + np.arange(n)))

@@ -64,3 +64,7 @@ class LidarStats:
     bad_capsules: int = 0  # dense: rejected where a capsule was expected (sync, checksum, angle)
     checksum_errors: int = 0  # dense: of those, failed only the checksum
     dropped_capsules: int = 0  # dense: valid but undecodable (no contiguous successor, reset, step)
+    implausible_samples: int = 0  # standard: dropped by plausibility.SampleCheck (the three below)
+    range_spikes: int = 0  # standard: returns off both agreeing neighbours
+    angle_jumps: int = 0  # standard: angles off the line of their neighbours
+    false_starts: int = 0  # standard: start-of-revolution flags away from 0 deg
