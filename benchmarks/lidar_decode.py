@@ -5,8 +5,8 @@ Run: .venv/bin/python benchmarks/lidar_decode.py [--nodes N]
 Standard nodes: samples/s for a whole buffer and for 4 KB reads (best of 5), the same for
 `rplidar`'s own per-node decoding of the same bytes, and, on a stream with 0.1 % random bytes
 inserted, the share of intact nodes recovered and of wrong samples emitted.
-Targets: >= 20 M samples/s whole, >= 5 M samples/s in 4 KB reads, >= 99.5 % recovered,
-<= 0.3 % wrong.
+Targets: >= 20 M samples/s whole, >= 5 M samples/s in 4 KB reads (also with the driver's
+plausibility check after the decoder), >= 99.5 % recovered, <= 0.3 % wrong.
 Dense capsules (N samples, 40 per capsule): samples/s whole and in 4 KB reads (best of 5); with
 0.1 % inserted bytes (one capsule in 12 hit), the share of intact capsules recovered and of
 wrong capsules emitted. Each hit capsule also costs the intact one before it, which cannot be
@@ -22,6 +22,7 @@ import time
 import numpy as np
 
 from echogui.devices.lidar import protocol as P
+from echogui.devices.lidar.plausibility import CheckedNodeDecoder
 
 
 def synthetic_stream(n: int, seed: int = 0) -> bytes:
@@ -51,6 +52,15 @@ def ours(raw: bytes, chunk: int) -> tuple[float, P.Nodes]:
     dec = P.NodeDecoder()
     t = time.perf_counter()
     parts = [dec.feed(raw[i:i + chunk]) for i in range(0, len(raw), chunk)]
+    out = P.Nodes.concat(parts)
+    return time.perf_counter() - t, out
+
+
+def checked(raw: bytes, chunk: int) -> tuple[float, P.Nodes]:
+    """The driver's path in standard mode: the decoder, then the plausibility check."""
+    dec = CheckedNodeDecoder()
+    t = time.perf_counter()
+    parts = [dec.feed(raw[i:i + chunk]) for i in range(0, len(raw), chunk)] + [dec.flush()]
     out = P.Nodes.concat(parts)
     return time.perf_counter() - t, out
 
@@ -124,6 +134,9 @@ def main() -> None:
     dt4, out4 = best(lambda: ours(raw, 4096))
     print(f"ours, 4 KB reads:                  {len(out4) / dt4 / 1e6:6.1f} M samples/s"
           f"  (target >= 5)")
+    dtk, outk = best(lambda: checked(raw, 4096))
+    print(f"ours + plausibility check, 4 KB reads: {len(outk) / dtk / 1e6:6.1f} M samples/s"
+          f"  (the driver's path; target >= 5; {len(out4) - len(outk)} of {len(out4)} dropped)")
     m = min(n, 200_000)
     dtr, nr = best(lambda: rplidar_package(raw[:m * P.NODE_SIZE]), reps=2)
     print(f"rplidar 0.9.2 _process_scan:       {nr / dtr / 1e6:6.2f} M samples/s"

@@ -1,6 +1,7 @@
 """The fault campaign's smaller form (benchmarks/faults.py has the counts): every part runs
-with a few cases and its targets must hold, except the C1 wrong-sample rate, a property of
-the standard node format measured by the benchmark (tests/devices/lidar cover the decoders)."""
+with a few cases and its targets must hold, except the C1 wrong-sample rate, which needs the
+benchmark's counts to be judged (here a handful of wrong samples in 4,000 decide it;
+tests/devices/lidar cover the decoders and the plausibility check)."""
 
 from __future__ import annotations
 

@@ -1,9 +1,21 @@
 """C1 stream corruption: random bytes and real frames with bytes flipped, inserted or deleted,
-fed to the driver's decoders (standard nodes, dense capsules) in random chunk sizes.
+fed to the driver's decoders in random chunk sizes: standard nodes as the driver emits them
+(`plausibility.CheckedNodeDecoder`: the decoder, then the plausibility check), the bare node
+decoder for comparison, and dense capsules.
 
-A decoded sample is right when it comes from a unit (node, capsule) the corruption left
-intact and equals what the clean stream decodes to there; anything else emitted is wrong.
-Hangs: a feed that takes over HANG_S. Memory growth: traced memory at the end of a run over
+Real frames (standard nodes): what a C1 sends in the app, from the simulator: half a
+calibration over the board, half the chest sweeps (devices.sim.capture, default noise model:
+outliers, mixed pixels and dropouts included). Dense capsules: random ranges (their checksum
+covers every byte).
+
+Wrong: a sample emitted whose angle or distance differs from the true one, i.e. what the
+clean stream decodes to at the node or capsule the sample's bytes start at (any difference:
+both are integers of the format's quantum, 1/64 deg and 0.25 mm); a sample from bytes where
+no node or capsule starts is wrong. A sample right in both but wrong only in its quality or
+start flag is counted apart ("meta"). Lost: true samples not emitted.
+Hangs: a feed that takes over HANG_S of CPU time, or over HANG_WALL_S of wall time (the
+decoders are pure computations: no I/O, no locks; on a loaded machine at nice 15 a feed's wall
+time is mostly waiting for a core). Memory growth: traced memory at the end of a run over
 what it was after its first tenth (outputs are counted, not kept), beyond MEMORY_SLACK_B.
 """
 
@@ -15,20 +27,30 @@ import tracemalloc
 import numpy as np
 
 from echogui.devices.lidar import protocol as P
+from echogui.devices.lidar.plausibility import CheckedNodeDecoder
 
 HANG_S = 2.0
+HANG_WALL_S = 20.0
 MEMORY_SLACK_B = 1 << 20
 RATIOS = (0.001, 0.01, 0.1)
 KINDS = ("flipped", "inserted", "deleted")
 
 
-def node_stream(n: int, seed: int) -> bytes:
-    rng = np.random.default_rng(seed)
-    angle = (np.arange(n) * 0.72 + rng.uniform(0, 360)) % 360
-    r = rng.uniform(0.2, 8.0, n)
-    r[rng.random(n) < 0.02] = 0.0
-    q = np.where(r > 0, rng.integers(10, 63, n), 0)
-    return P.encode_nodes(angle, r, q, np.r_[False, np.diff(angle) < 0])
+def node_stream(n: int, seed: int, model=None) -> bytes:
+    """n samples of real frames (see the module docstring) as standard nodes; `model`: the
+    simulator's C1Model (its default noise model if None)."""
+    from echogui.devices.sim.capture import SimOptions, simulate_calibration, simulate_sweeps
+    from echogui.devices.sim.sensor import C1Model
+
+    half = n // 2
+    m = C1Model() if model is None else model
+    cal, _ = simulate_calibration(SimOptions(seed=seed, model=m, revolutions=max(0.1, half / (20 * 500))))
+    sweeps, _ = simulate_sweeps(SimOptions(seed=seed, model=m, speed_m_s=0.05 if n - half > 40_000 else 0.5))
+    a = np.concatenate([cal["angle_deg"][:half], sweeps.angle_deg[:n - half]])
+    r = np.concatenate([cal["range_m"][:half], sweeps.range_m[:n - half]])
+    q = np.concatenate([cal["quality"][:half], sweeps.quality[:n - half]])
+    start = np.r_[False, (np.diff(a) < -180) & (a[1:] < 1.0)]  # the wraps (not the jumps between poses)
+    return P.encode_nodes(a, r, q, start)
 
 
 def capsule_stream(n: int, seed: int) -> bytes:
@@ -40,7 +62,8 @@ def capsule_stream(n: int, seed: int) -> bytes:
 
 
 def corrupt(raw: bytes, ratio: float, kind: str, rng, unit: int):
-    """(corrupted bytes, new offset of each original unit, or -1 where the corruption hit it)."""
+    """(corrupted bytes, new offset of each original unit's first byte, whether the corruption
+    hit the unit)."""
     a = np.frombuffer(raw, np.uint8)
     k = int(round(a.size * ratio))
     starts = np.arange(0, a.size - unit + 1, unit)
@@ -61,13 +84,13 @@ def corrupt(raw: bytes, ratio: float, kind: str, rng, unit: int):
         out = np.delete(a, pos)
         damaged = np.searchsorted(pos, ends, "left") > np.searchsorted(pos, starts, "left")
         new = starts - np.searchsorted(pos, starts, "left")
-    return out.tobytes(), np.where(damaged, -1, new).astype(np.int64)
+    return out.tobytes(), new.astype(np.int64), damaged
 
 
-def _feed_all(decoder, data: bytes, rng, on_out) -> tuple[int, float, int, int]:
-    """Feed `data` in random chunks of 1..4096 bytes: (exceptions, longest feed s, memory
-    growth B, samples emitted); `on_out(result)` sees each output."""
-    exceptions, longest, emitted = 0, 0.0, 0
+def _feed_all(decoder, data: bytes, rng, on_out) -> tuple[int, tuple[float, float], int, int]:
+    """Feed `data` in random chunks of 1..4096 bytes: (exceptions, longest feed (CPU s, wall
+    s), memory growth B, samples emitted); `on_out(result)` sees each output."""
+    exceptions, longest, longest_wall, emitted = 0, 0.0, 0.0, 0
     tracemalloc.start()
     early = None
     pos, n = 0, len(data)
@@ -75,49 +98,61 @@ def _feed_all(decoder, data: bytes, rng, on_out) -> tuple[int, float, int, int]:
         size = int(rng.integers(1, 4097))
         chunk = data[pos:pos + size]
         pos += size
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         try:
             out = decoder.feed(chunk)
         except Exception:  # noqa: BLE001 - counted: a decoder must never raise on bytes
             exceptions += 1
             out = None
-        longest = max(longest, time.perf_counter() - t0)
+        longest = max(longest, time.thread_time() - c0)
+        longest_wall = max(longest_wall, time.perf_counter() - t0)
         if out is not None:
             emitted += len(out)
             on_out(out)
         if early is None and pos >= n // 10:
             early = tracemalloc.get_traced_memory()[0]
+    if hasattr(decoder, "flush"):  # the end of the stream: what the check still holds
+        out = decoder.flush()
+        emitted += len(out)
+        on_out(out)
     growth = tracemalloc.get_traced_memory()[0] - (early or 0)
     tracemalloc.stop()
-    return exceptions, longest, max(growth, 0), emitted
+    return exceptions, (longest, longest_wall), max(growth, 0), emitted
 
 
 def _reference(decoder_cls, raw: bytes, unit: int) -> dict:
+    """What the clean stream decodes to, by unit: nodes (angle, distance, quality, start),
+    capsules [(angle, distance)] * 40."""
+    if decoder_cls is not P.CapsuleDecoder:
+        out = P.NodeDecoder().feed(raw)
+        return {int(o) // unit: (int(a), int(d), int(q), bool(s)) for o, a, d, q, s in
+                zip(out.offset, out.angle_q6, out.dist_q2, out.quality, out.start_flag)}
     out = decoder_cls().feed(raw)
-    if decoder_cls is P.NodeDecoder:
-        return {int(o) // unit: (int(a), int(d), int(q)) for o, a, d, q in
-                zip(out.offset, out.angle_q6, out.dist_q2, out.quality)}
     k = P.CAPSULE_SAMPLES  # capsule_offset has one entry per capsule, i.e. per k samples
     return {int(o) // unit: list(zip(out.angle_q6[i * k:(i + 1) * k].tolist(), out.dist_mm[i * k:(i + 1) * k].tolist()))
             for i, o in enumerate(out.capsule_offset.tolist())}
 
 
-def _judge(decoder_cls, new_offsets, ref, unit, in_place: bool = False):
-    """A function counting the wrong samples of one decoder output: [wrong, of them wrong in
-    the distance alone]. The second is counted where bytes kept their places (flips): a node
-    whose angle and quality are right but whose distance is not was hit in the two distance
-    bytes, which no check of the standard format covers (no decoder can refuse it)."""
-    where = {int(o): u for u, o in enumerate(new_offsets) if o >= 0}
-    wrong = [0, 0]
-    if decoder_cls is P.NodeDecoder:
+def _judge(decoder_cls, new_offsets, ref, unit):
+    """A function counting the samples of one decoder output: [wrong, of them wrong in the
+    distance alone (angle right), right but wrong in quality or start flag, right]. A node
+    whose angle is right but whose distance is not was hit in its two distance bytes, which
+    no check of the standard format covers."""
+    where = {int(o): u for u, o in enumerate(new_offsets.tolist())}
+    counts = [0, 0, 0, 0]
+    if decoder_cls is not P.CapsuleDecoder:
         def judge(out):
-            for o, a, d, q in zip(out.offset.tolist(), out.angle_q6.tolist(), out.dist_q2.tolist(),
-                                  out.quality.tolist()):
+            for o, a, d, q, s in zip(out.offset.tolist(), out.angle_q6.tolist(), out.dist_q2.tolist(),
+                                     out.quality.tolist(), out.start_flag.tolist()):
                 u = where.get(o)
-                if u is None or ref.get(u) != (a, d, q):
-                    wrong[0] += 1
-                    r = ref.get(o // unit) if in_place and o % unit == 0 else None
-                    wrong[1] += r is not None and r[0] == a and r[2] == q and r[1] != d
+                r = ref.get(u) if u is not None else None
+                if r is None or r[0] != a or r[1] != d:
+                    counts[0] += 1
+                    counts[1] += r is not None and r[0] == a
+                elif r[2] != q or r[3] != s:
+                    counts[2] += 1
+                else:
+                    counts[3] += 1
     else:
         k = P.CAPSULE_SAMPLES
 
@@ -127,36 +162,75 @@ def _judge(decoder_cls, new_offsets, ref, unit, in_place: bool = False):
                 got = list(zip(a[i * k:(i + 1) * k], d[i * k:(i + 1) * k]))
                 u = where.get(o)
                 want = ref.get(u) if u is not None else None
-                wrong[0] += len(got) if want is None else sum(g != w for g, w in zip(got, want))
-    return judge, wrong
+                bad = len(got) if want is None else sum(g != w for g, w in zip(got, want))
+                counts[0] += bad
+                counts[3] += len(got) - bad
+    return judge, counts
+
+
+class _Tapped(CheckedNodeDecoder):
+    """The driver's path, keeping the bare decoder's last output (`last_bare`) on the way."""
+
+    def __init__(self):
+        super().__init__()
+        self.bare, self.last_bare = 0, P.Nodes.empty()
+
+    def feed(self, data: bytes) -> P.Nodes:
+        self.last_bare = self.decoder.feed(data)
+        self.bare += len(self.last_bare)
+        return self.check.feed(self.last_bare)
+
+    def flush(self) -> P.Nodes:
+        self.last_bare = P.Nodes.empty()
+        return super().flush()
 
 
 def run(scale: float = 1.0, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
     rows = []
     n_random = int(1_000_000 * scale)
-    for name, cls in (("nodes", P.NodeDecoder), ("capsules", P.CapsuleDecoder)):
+    for name, cls in (("nodes", CheckedNodeDecoder), ("capsules", P.CapsuleDecoder)):
         junk = rng.integers(0, 256, n_random, dtype=np.uint8).tobytes()
         exc, longest, growth, emitted = _feed_all(cls(), junk, rng, lambda out: None)
         rows.append({"decoder": name, "input": f"{n_random} random bytes", "ratio": None, "exceptions": exc,
-                     "hangs": int(longest > HANG_S), "longest_feed_ms": 1e3 * longest,
+                     **_timing(longest),
                      "memory_growth_B": growth, "emitted": emitted, "wrong": emitted, "wrong_pct": None})
     n_samples = int(200_000 * scale)
-    for name, cls, make, unit in (("nodes", P.NodeDecoder, node_stream, P.NODE_SIZE),
-                                  ("capsules", P.CapsuleDecoder, capsule_stream, P.CAPSULE_SIZE)):
-        raw = make(n_samples, seed)
+    bare_rows = []
+    streams = {P.NODE_SIZE: node_stream(n_samples, seed), P.CAPSULE_SIZE: capsule_stream(n_samples, seed)}
+    for name, unit in (("nodes", P.NODE_SIZE), ("capsules", P.CAPSULE_SIZE)):
+        raw = streams[unit]
+        cls = P.CapsuleDecoder if unit == P.CAPSULE_SIZE else P.NodeDecoder
         ref = _reference(cls, raw, unit)
+        samples = len(ref) * (P.CAPSULE_SAMPLES if unit == P.CAPSULE_SIZE else 1)
         for ratio in RATIOS:
             for kind in KINDS:
-                data, new = corrupt(raw, ratio, kind, rng, unit)
-                judge, wrong = _judge(cls, new, ref, unit, in_place=kind == "flipped")
-                exc, longest, growth, emitted = _feed_all(cls(), data, rng, judge)
-                rows.append({"decoder": name, "input": f"{kind} {100 * ratio:g} %", "ratio": ratio,
-                             "exceptions": exc, "hangs": int(longest > HANG_S), "longest_feed_ms": 1e3 * longest,
-                             "memory_growth_B": growth, "emitted": emitted, "wrong": wrong[0],
-                             "wrong_pct": 100.0 * wrong[0] / max(emitted, 1),
-                             "distance_only_pct": 100.0 * wrong[1] / max(emitted, 1)})
-    worst_low = max(r["wrong_pct"] for r in rows if r["ratio"] == 0.001)
+                data, new, _ = corrupt(raw, ratio, kind, rng, unit)
+                judge, c = _judge(cls, new, ref, unit)
+                on_out = judge
+                if unit == P.NODE_SIZE:  # the driver's path, and the bare decoder inside it
+                    judge_bare, c_bare = _judge(cls, new, ref, unit)
+                    dec = _Tapped()
+
+                    def on_out(out, judge=judge, judge_bare=judge_bare, dec=dec):
+                        judge(out)
+                        judge_bare(dec.last_bare)
+                else:
+                    dec = cls()
+                exc, longest, growth, emitted = _feed_all(dec, data, rng, on_out)
+                common = {"input": f"{kind} {100 * ratio:g} %", "ratio": ratio, "exceptions": exc,
+                          **_timing(longest), "memory_growth_B": growth}
+                rows.append({"decoder": name, **common, **_counts(c, emitted, samples)})
+                if unit == P.NODE_SIZE:
+                    rows[-1]["implausible"] = dec.check.counters.dropped
+                    bare_rows.append({"decoder": "bare nodes", **common, **_counts(c_bare, dec.bare, samples)})
+    rows += bare_rows
+    from echogui.devices.sim.sensor import C1Model
+
+    rows.append(_clean_drops(streams[P.NODE_SIZE], rng, "clean"))
+    good_only = node_stream(n_samples, seed, C1Model(outlier_p=0.0, mixed_pixel_p=0.0))
+    rows.append(_clean_drops(good_only, rng, "clean, no outliers/mixed"))
+    worst_low = max(r["wrong_pct"] for r in rows if r["ratio"] == 0.001 and r["decoder"] != "bare nodes")
     targets = {
         "C1 exceptions": (sum(r["exceptions"] for r in rows), 0),
         "C1 hangs": (sum(r["hangs"] for r in rows), 0),
@@ -166,16 +240,51 @@ def run(scale: float = 1.0, seed: int = 0) -> dict:
     return {"rows": rows, "targets": targets}
 
 
+def _timing(longest: tuple[float, float]) -> dict:
+    cpu, wall = longest
+    return {"hangs": int(cpu > HANG_S or wall > HANG_WALL_S), "longest_feed_ms": 1e3 * cpu,
+            "longest_feed_wall_ms": 1e3 * wall}
+
+
+def _counts(c: list, emitted: int, samples: int) -> dict:
+    return {"emitted": emitted, "wrong": c[0], "wrong_pct": 100.0 * c[0] / max(emitted, 1),
+            "distance_only_pct": 100.0 * c[1] / max(emitted, 1), "meta_pct": 100.0 * c[2] / max(emitted, 1),
+            "lost_pct": 100.0 * (samples - c[2] - c[3]) / max(samples, 1)}
+
+
+def _clean_drops(raw: bytes, rng, what: str) -> dict:
+    """The driver's path on clean real frames: what the plausibility check drops there. With
+    the default noise model that includes its outliers (1 %, up to 60 mm off) and mixed pixels;
+    without them, every sample dropped was a good one."""
+    dec = CheckedNodeDecoder()
+    exc, longest, growth, emitted = _feed_all(dec, raw, rng, lambda out: None)
+    n = len(raw) // P.NODE_SIZE
+    c = dec.check.counters
+    return {"decoder": "nodes", "input": what, "ratio": 0.0, "exceptions": exc, **_timing(longest),
+            "memory_growth_B": growth, "emitted": emitted, "wrong": 0,
+            "wrong_pct": 0.0, "implausible": c.dropped, "dropped_pct": 100.0 * c.dropped / max(n, 1),
+            "lost_pct": 100.0 * (n - emitted) / n}
+
+
 def report(res: dict) -> list[str]:
-    lines = [f"{'decoder':9s} {'input':22s} {'emitted':>9s} {'wrong':>8s} {'wrong %':>8s} {'exc':>4s} "
-             f"{'hang':>4s} {'max feed ms':>11s} {'mem +KB':>8s}"]
+    lines = [f"{'decoder':10s} {'input':22s} {'emitted':>9s} {'wrong':>8s} {'wrong %':>8s} {'dist %':>7s} "
+             f"{'meta %':>7s} {'lost %':>7s} {'dropped':>7s} {'exc':>4s} {'hang':>4s} {'max feed ms':>11s} {'(wall)':>8s} {'mem +KB':>8s}"]
+
+    def pct(r, k):
+        return "-" if r.get(k) is None else f"{r[k]:.3f}"
     for r in res["rows"]:
-        wp = "-" if r["wrong_pct"] is None else f"{r['wrong_pct']:.3f}"
-        lines.append(f"{r['decoder']:9s} {r['input']:22s} {r['emitted']:9d} {r['wrong']:8d} {wp:>8s} "
-                     f"{r['exceptions']:4d} {r['hangs']:4d} {r['longest_feed_ms']:11.2f} "
+        lines.append(f"{r['decoder']:10s} {r['input']:22s} {r['emitted']:9d} {r['wrong']:8d} {pct(r, 'wrong_pct'):>8s} "
+                     f"{pct(r, 'distance_only_pct'):>7s} {pct(r, 'meta_pct'):>7s} {pct(r, 'lost_pct'):>7s} "
+                     f"{r.get('implausible', '-')!s:>7s} {r['exceptions']:4d} {r['hangs']:4d} "
+                     f"{r['longest_feed_ms']:11.2f} {r.get('longest_feed_wall_ms', 0):8.0f} "
                      f"{r['memory_growth_B'] / 1024:8.1f}")
     for r in res["rows"]:
-        if r["decoder"] == "nodes" and r["input"] == "flipped 0.1 %":
-            lines.append(f"  nodes, flipped 0.1 %: {r['distance_only_pct']:.3f} % of the samples are wrong in the "
-                         "distance alone, which the standard format does not check: no decoder can refuse them")
+        if r["input"].startswith("clean"):
+            lines.append(f"  {r['input']}: the plausibility check dropped {r['implausible']} of "
+                         f"{r['emitted'] + r['implausible']} samples ({r['dropped_pct']:.3f} %)")
+    lines.append("  nodes: as the driver emits them (decoder + plausibility check); bare nodes: the decoder alone; "
+                 "wrong: angle or distance differs from the true sample; dist %: of them, angle right and distance "
+                 "wrong (the two bytes no check of the format covers); meta %: right but quality or start flag wrong; "
+                 "dropped: samples the plausibility check dropped; max feed ms: CPU time of the longest feed (its wall time "
+                 "beside)")
     return lines
