@@ -5,6 +5,7 @@ exit status 0 only when every target holds.
     .venv/bin/python benchmarks/faults.py            # the full campaign
     .venv/bin/python benchmarks/faults.py --quick    # a tenth of each count (< 3 min on 2 cores)
     .venv/bin/python benchmarks/faults.py --parts c1,motions
+    .venv/bin/python benchmarks/faults.py --live-budget-s 3600   # as many live rounds as fit
 
 Parts (benchmarks/fault_campaign/, one module each; their docstrings say what is counted):
 - c1: 10⁶ random bytes, and real frames with 0.1 / 1 / 10 % of bytes flipped, inserted or
@@ -39,7 +40,7 @@ FULL = {"c1": 1.0, "sessions": 1000, "motions": 10_000, "live": 100}
 PARTS = tuple(FULL)
 
 
-def run_part(name: str, n, seed: int, host: str) -> dict:
+def run_part(name: str, n, seed: int, host: str, deadline: float | None = None) -> dict:
     if name == "c1":
         from fault_campaign import c1
         return c1.run(float(n), seed)
@@ -50,7 +51,7 @@ def run_part(name: str, n, seed: int, host: str) -> dict:
         from fault_campaign import motions
         return motions.run(int(n), seed)
     from fault_campaign import live
-    return live.run(int(n), seed, host, log=lambda m: print(m, file=sys.stderr))
+    return live.run(int(n), seed, host, log=lambda m: print(m, file=sys.stderr), deadline=deadline)
 
 
 def _report(name: str, res: dict) -> list[str]:
@@ -58,10 +59,11 @@ def _report(name: str, res: dict) -> list[str]:
     return {"c1": c1, "sessions": sessions, "motions": motions, "live": live}[name].report(res)
 
 
-def _spawn(name: str, n, seed: int, host: str, out: Path) -> subprocess.Popen:
+def _spawn(name: str, n, seed: int, host: str, out: Path, deadline: float | None = None) -> subprocess.Popen:
     n = n if name == "c1" else int(n)
+    extra = [] if deadline is None else ["--deadline", repr(deadline)]
     return subprocess.Popen([sys.executable, str(Path(__file__)), "--part", name, "--n", str(n), "--seed", str(seed),
-                             "--host", host, "--json", str(out)], stderr=subprocess.PIPE, text=True)
+                             "--host", host, "--json", str(out)] + extra, stderr=subprocess.PIPE, text=True)
 
 
 def _merge_live(results: list[dict]) -> dict:
@@ -78,6 +80,9 @@ def main(argv=None) -> int:
     ap.add_argument("--parts", default=",".join(PARTS))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--host", default="127.0.61.2", help="loopback address of the first live world")
+    ap.add_argument("--live-budget-s", type=float, help="start no round of the four live faults that would end "
+                    "after this many seconds from the start (the report counts the trials that ran)")
+    ap.add_argument("--deadline", type=float, help=argparse.SUPPRESS)
     ap.add_argument("--part", help=argparse.SUPPRESS)
     ap.add_argument("--n", help=argparse.SUPPRESS)
     ap.add_argument("--json", help=argparse.SUPPRESS)
@@ -87,13 +92,14 @@ def main(argv=None) -> int:
         from fault_campaign import sessions
         return sessions.worker(Path(a.sessions_worker), a.seed)
     if a.part:
-        res = run_part(a.part, float(a.n) if a.part == "c1" else int(a.n), a.seed, a.host)
+        res = run_part(a.part, float(a.n) if a.part == "c1" else int(a.n), a.seed, a.host, a.deadline)
         Path(a.json).write_text(json.dumps(res, default=lambda o: o.item() if hasattr(o, "item") else str(o)))
         return 0
 
     parts = [p for p in a.parts.split(",") if p]
     counts = {p: (FULL[p] / 10 if a.quick else FULL[p]) for p in parts}
     t0 = time.perf_counter()
+    deadline = None if a.live_budget_s is None else time.time() + a.live_budget_s
     tmp = Path(tempfile.mkdtemp(prefix="echogui-faults-"))
     host_base = a.host.rsplit(".", 1)[0]
     jobs = []  # (part, out path, process)
@@ -102,7 +108,7 @@ def main(argv=None) -> int:
         halves = [n_live - n_live // 2, n_live // 2] if n_live > 1 else [n_live]
         for k, n in enumerate(h for h in halves if h):
             out = tmp / f"live{k}.json"
-            jobs.append(("live", out, _spawn("live", n, a.seed + 1000 * k, f"{host_base}.{2 + k}", out)))
+            jobs.append(("live", out, _spawn("live", n, a.seed + 1000 * k, f"{host_base}.{2 + k}", out, deadline)))
     results, crashed = {}, {}
     for p in parts:
         if p == "live":
@@ -133,6 +139,10 @@ def main(argv=None) -> int:
             print(f"  the part itself failed: {crashed[p]}")
             continue
         print("\n".join(_report(p, results[p])))
+        if p == "live" and a.live_budget_s is not None:
+            ran = min(t["trials"] for t in results[p]["table"].values())
+            print(f"  the time budget (--live-budget-s {a.live_budget_s:g}) let {ran} of {int(counts[p])} trials "
+                  "per fault run")
     print("\n== targets ==")
     ok_all = not crashed
     for p in parts:

@@ -269,9 +269,11 @@ def _kept(session: Session, phase: str, events, shown, t_fault: float) -> bool:
     return True
 
 
-def run(n_per_fault: int, seed: int, host: str, log=print, durations: dict | None = DURATIONS_S) -> dict:
+def run(n_per_fault: int, seed: int, host: str, log=print, durations: dict | None = DURATIONS_S,
+        deadline: float | None = None) -> dict:
     """`durations`: how long each phase runs without a fault (s); measured first if None.
-    The fault's moment is uniform over the middle 80 % of it."""
+    The fault's moment is uniform over the middle 80 % of it. `deadline` (time.time()): no
+    round of the four faults is started that would end after it (the counts say how many ran)."""
     rng = np.random.default_rng(seed)
     rows = []
     with tempfile.TemporaryDirectory(prefix="echogui-faults-live-") as tmp:
@@ -283,7 +285,11 @@ def run(n_per_fault: int, seed: int, host: str, log=print, durations: dict | Non
                     durations[phase] = _dry_run(cell, phase, Path(tmp))
                     cell.reset()
                     log(f"live: {phase} takes {durations[phase]:.1f} s without a fault")
+            t_run = time.time()
             for k in range(n_per_fault):
+                if deadline is not None and k and time.time() + (time.time() - t_run) / k > deadline:
+                    log(f"live: the time budget ends the run after {k} rounds of {n_per_fault}")
+                    break
                 for fault in FAULTS:
                     phase = PHASES[(k + FAULTS.index(fault)) % len(PHASES)]
                     delay = float(rng.uniform(0.1, 0.9) * durations[phase])
