@@ -31,6 +31,7 @@ from echogui.devices.lidar.plausibility import CheckedNodeDecoder
 
 HANG_S = 2.0
 HANG_WALL_S = 20.0
+NOISE_SIGMA_Q2 = (2.0 * 4, 0.002)  # the C1's range noise, 2 mm + 0.2 % of the range, in q2 (0.25 mm)
 MEMORY_SLACK_B = 1 << 20
 RATIOS = (0.001, 0.01, 0.1)
 KINDS = ("flipped", "inserted", "deleted")
@@ -135,11 +136,12 @@ def _reference(decoder_cls, raw: bytes, unit: int) -> dict:
 
 def _judge(decoder_cls, new_offsets, ref, unit):
     """A function counting the samples of one decoder output: [wrong, of them wrong in the
-    distance alone (angle right), right but wrong in quality or start flag, right]. A node
-    whose angle is right but whose distance is not was hit in its two distance bytes, which
-    no check of the standard format covers."""
+    distance alone (angle right), right but wrong in quality or start flag, right, wrong
+    beyond the noise]. A node whose angle is right but whose distance is not was hit in its two
+    distance bytes, which no check of the standard format covers; beyond the noise: wrong in
+    the angle, or in the distance by more than 3 sigma of the C1's range noise (2 mm + 0.2 %)."""
     where = {int(o): u for u, o in enumerate(new_offsets.tolist())}
-    counts = [0, 0, 0, 0]
+    counts = [0, 0, 0, 0, 0]
     if decoder_cls is not P.CapsuleDecoder:
         def judge(out):
             for o, a, d, q, s in zip(out.offset.tolist(), out.angle_q6.tolist(), out.dist_q2.tolist(),
@@ -148,7 +150,9 @@ def _judge(decoder_cls, new_offsets, ref, unit):
                 r = ref.get(u) if u is not None else None
                 if r is None or r[0] != a or r[1] != d:
                     counts[0] += 1
-                    counts[1] += r is not None and r[0] == a
+                    dist_only = r is not None and r[0] == a
+                    counts[1] += dist_only
+                    counts[4] += not dist_only or abs(d - r[1]) > 3 * (NOISE_SIGMA_Q2[0] + NOISE_SIGMA_Q2[1] * r[1])
                 elif r[2] != q or r[3] != s:
                     counts[2] += 1
                 else:
@@ -164,6 +168,7 @@ def _judge(decoder_cls, new_offsets, ref, unit):
                 want = ref.get(u) if u is not None else None
                 bad = len(got) if want is None else sum(g != w for g, w in zip(got, want))
                 counts[0] += bad
+                counts[4] += bad
                 counts[3] += len(got) - bad
     return judge, counts
 
@@ -249,6 +254,7 @@ def _timing(longest: tuple[float, float]) -> dict:
 def _counts(c: list, emitted: int, samples: int) -> dict:
     return {"emitted": emitted, "wrong": c[0], "wrong_pct": 100.0 * c[0] / max(emitted, 1),
             "distance_only_pct": 100.0 * c[1] / max(emitted, 1), "meta_pct": 100.0 * c[2] / max(emitted, 1),
+            "beyond_noise_pct": 100.0 * c[4] / max(emitted, 1),
             "lost_pct": 100.0 * (samples - c[2] - c[3]) / max(samples, 1)}
 
 
@@ -268,13 +274,14 @@ def _clean_drops(raw: bytes, rng, what: str) -> dict:
 
 def report(res: dict) -> list[str]:
     lines = [f"{'decoder':10s} {'input':22s} {'emitted':>9s} {'wrong':>8s} {'wrong %':>8s} {'dist %':>7s} "
-             f"{'meta %':>7s} {'lost %':>7s} {'dropped':>7s} {'exc':>4s} {'hang':>4s} {'max feed ms':>11s} {'(wall)':>8s} {'mem +KB':>8s}"]
+             f"{'meta %':>7s} {'>3σ %':>7s} {'lost %':>7s} {'dropped':>7s} {'exc':>4s} {'hang':>4s} {'max feed ms':>11s} {'(wall)':>8s} {'mem +KB':>8s}"]
 
     def pct(r, k):
         return "-" if r.get(k) is None else f"{r[k]:.3f}"
     for r in res["rows"]:
         lines.append(f"{r['decoder']:10s} {r['input']:22s} {r['emitted']:9d} {r['wrong']:8d} {pct(r, 'wrong_pct'):>8s} "
-                     f"{pct(r, 'distance_only_pct'):>7s} {pct(r, 'meta_pct'):>7s} {pct(r, 'lost_pct'):>7s} "
+                     f"{pct(r, 'distance_only_pct'):>7s} {pct(r, 'meta_pct'):>7s} {pct(r, 'beyond_noise_pct'):>7s} "
+                     f"{pct(r, 'lost_pct'):>7s} "
                      f"{r.get('implausible', '-')!s:>7s} {r['exceptions']:4d} {r['hangs']:4d} "
                      f"{r['longest_feed_ms']:11.2f} {r.get('longest_feed_wall_ms', 0):8.0f} "
                      f"{r['memory_growth_B'] / 1024:8.1f}")
@@ -285,6 +292,7 @@ def report(res: dict) -> list[str]:
     lines.append("  nodes: as the driver emits them (decoder + plausibility check); bare nodes: the decoder alone; "
                  "wrong: angle or distance differs from the true sample; dist %: of them, angle right and distance "
                  "wrong (the two bytes no check of the format covers); meta %: right but quality or start flag wrong; "
+                 ">3σ %: wrong in the angle or by more than 3 sigma of the range noise; "
                  "dropped: samples the plausibility check dropped; max feed ms: CPU time of the longest feed (its wall time "
                  "beside)")
     return lines
