@@ -115,6 +115,18 @@ def test_unplug_mid_scan_raises_from_read_quickly(lidar, emulator):
     assert "read failed" in lidar.stats().error
 
 
+def test_requests_to_an_unplugged_lidar_raise_disconnected(lidar, emulator):
+    # The fault campaign's finding: pyserial's flush raises termios.error (not an OSError) on a
+    # port that is gone, which reached the operator as "(5, 'Input/output error')".
+    emulator.unplug()
+    time.sleep(0.05)
+    with pytest.raises(LidarDisconnected, match="LiDAR still connected"):
+        lidar.start_scan()
+    with pytest.raises(LidarDisconnected):
+        lidar.get_health()
+    assert not lidar.scanning
+
+
 def test_garbage_in_stream_is_resynchronised_and_counted(lidar, emulator):
     lidar.start_scan()
     assert collect(lidar, 0.5) is not None

@@ -47,6 +47,11 @@ __all__ = ["RPLidarC1", "SampleBlock", "LidarInfo", "LidarHealth", "LidarConf", 
            "find_c1_port"]
 
 _ENOTTY_LIKE = (errno.ENOTTY, errno.EINVAL)
+try:  # pyserial's flush and line settings raise termios.error (no OSError) on a port that is gone
+    import termios
+    _PORT_ERRORS: tuple = (OSError, serial.SerialException, termios.error)
+except ImportError:  # not POSIX
+    _PORT_ERRORS = (OSError, serial.SerialException)
 
 
 class RPLidarC1:
@@ -133,7 +138,7 @@ class RPLidarC1:
     def _set_line(ser, name: str, value: bool) -> None:
         try:
             setattr(ser, name, value)
-        except (OSError, serial.SerialException) as e:
+        except _PORT_ERRORS as e:
             if getattr(e, "errno", None) not in _ENOTTY_LIKE:
                 raise
 
@@ -147,7 +152,7 @@ class RPLidarC1:
         if self._ser is not None:
             try:
                 self._ser.close()
-            except (OSError, serial.SerialException):
+            except _PORT_ERRORS:
                 pass
             self._ser = None
 
@@ -176,7 +181,7 @@ class RPLidarC1:
     def _write(self, data: bytes) -> None:
         try:
             self._ser.write(data)
-        except (OSError, serial.SerialException) as e:
+        except _PORT_ERRORS as e:
             raise LidarDisconnected(f"{self.port}: write failed ({e}); is the LiDAR still "
                                     "connected?") from None
 
@@ -184,7 +189,7 @@ class RPLidarC1:
         ser = self._ser
         try:
             return ser.read(max(1, min(ser.in_waiting, 65536)))
-        except (OSError, serial.SerialException) as e:
+        except _PORT_ERRORS as e:
             raise LidarDisconnected(f"{self.port}: read failed ({e}); is the LiDAR still "
                                     "connected?") from None
 
@@ -242,7 +247,7 @@ class RPLidarC1:
         self._rx.clear()
         try:
             self._ser.reset_input_buffer()
-        except (OSError, serial.SerialException):
+        except _PORT_ERRORS:
             pass
         self._write(P.encode_request(cmd, payload))
         return self._read_answer(what, expect_type, True, timeout_s)[1]
@@ -309,7 +314,7 @@ class RPLidarC1:
         banner = self._drain(quiet_s=self.reset_wait_s, max_s=self.reset_wait_s)
         try:
             self._ser.reset_input_buffer()
-        except (OSError, serial.SerialException):
+        except _PORT_ERRORS:
             pass
         return banner.decode("ascii", "replace")
 
@@ -513,7 +518,7 @@ class RPLidarC1:
                 if not data:
                     try:
                         data = ser.read(max(1, min(ser.in_waiting, 65536)))
-                    except (OSError, serial.SerialException, TypeError, AttributeError) as e:
+                    except (*_PORT_ERRORS, TypeError, AttributeError) as e:
                         self._fail(LidarDisconnected(
                             f"{self.port}: the LiDAR stopped responding: read failed ({e}); "
                             "check the USB cable"))
