@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/calibration.py [--captures 20] [--scenario both|present|clutter]
     .venv/bin/python benchmarks/calibration.py --app-plan fast|fixed [--captures 20]
+    .venv/bin/python benchmarks/calibration.py --driver-check   # the samples the C1 driver would keep
 
 Two scenarios, 20 seeded captures each, printed one after the other and then side by side:
 
@@ -36,6 +37,11 @@ Measured 2026-12-25 (2 cores, shared machine, `benchmarks/calibration.py`, the d
   issue's own oracle figures (0.66, 0.81 mm) agree.
 - present: median 0.40 mm / 0.044 deg before and after the selection; calibrate() CPU
   median 0.47 s (0.28 s with the lines alone, 0.56 s when the rounds always ran three).
+
+`--driver-check` (2026-12-25): each pose's samples through the C1 driver's plausibility check
+first (as standard nodes; what it drops is removed): present 0.408 mm / 0.0445 deg median, 19/20
+(without: 0.402 / 0.0443), 0.20 % of the samples dropped; clutter 0.991 mm / 0.0636 deg, 20/20
+(without: 0.972 / 0.0692, 19/20), 0.40 % dropped (the noise model's outliers, most of it).
 
 `--app-plan`: the app's geometry instead (the work cell's board, the simulated holder's
 mount with a random extra 0-3 mm / 0-1 deg per capture, the pose sets the app plans for it):
@@ -74,6 +80,9 @@ def main() -> None:
                     help="instead: N noise draws on one pose set, comparing 'plane' and 'range' "
                          "(bias and spread per axis, in units of the estimator's own spread)")
     ap.add_argument("--app-plan", choices=("fast", "fixed"), default=None)
+    ap.add_argument("--driver-check", action="store_true",
+                    help="calibrate on the samples the C1 driver emits: each pose's samples as standard nodes "
+                         "through its plausibility check (devices.lidar.plausibility), the dropped ones removed")
     args = ap.parse_args()
     if args.fixed_geometry:
         return fixed_geometry(args)
@@ -97,6 +106,38 @@ def main() -> None:
                   f"{np.median(r['dR']):10.4f} {np.max(r['dR']):7.4f} {inside:>6}")
 
 
+def driver_check(cap: dict, truth: dict | None = None) -> tuple[dict, dict | None, int]:
+    """The capture as the C1 driver would have emitted it: each pose's samples encoded as
+    standard nodes and passed through the driver's plausibility check; (capture, truth with its
+    per-sample arrays cut alike, samples dropped)."""
+    from echogui.devices.lidar import protocol as P
+    from echogui.devices.lidar.plausibility import SampleCheck
+
+    keep = np.ones(cap["range_m"].size, bool)
+    q = cap.get("quality", np.full(keep.size, 40, np.uint8))
+    for k in np.unique(cap["pose_index"]):
+        idx = np.flatnonzero(cap["pose_index"] == k)
+        a = np.asarray(cap["angle_deg"], float)[idx]
+        start = np.r_[False, (np.diff(a) < -180) & (a[1:] < 1.0)]
+        nodes, _ = P.decode_nodes(P.encode_nodes(a, cap["range_m"][idx], q[idx], start))
+        _, ok = SampleCheck().check(nodes, final=True)
+        keep[idx] = ok
+    n = keep.size
+    out = {key: (v[keep] if isinstance(v, np.ndarray) and v.shape[:1] == (n,) and key != "tcp_poses" else v)
+           for key, v in cap.items()}
+    if truth is not None and "sample_truth" in truth:
+        st = {key: (v[keep] if isinstance(v, np.ndarray) and v.shape[:1] == (n,) else v)
+              for key, v in truth["sample_truth"].items()}
+        truth = {**truth, "sample_truth": st}
+    return out, truth, int(n - keep.sum())
+
+
+def _print_checked(checked: list) -> None:
+    if checked:
+        d, n = (sum(c[i] for c in checked) for i in (0, 1))
+        print(f"driver's plausibility check: dropped {d} of {n} samples ({100 * d / n:.3f} %)")
+
+
 def _errors(T: np.ndarray, T_true: np.ndarray):
     """(|dt| mm, |dR| deg, dR rotation vector about {C} (rad), dt (m))."""
     dR = Rotation.from_matrix(T[:3, :3] @ T_true[:3, :3].T).as_rotvec()
@@ -114,6 +155,7 @@ def present(args, params) -> dict:
           f"{args.revolutions} revolutions a pose")
     noise = synth.NoiseModel()
     rows = []
+    checked = []
     print(f"{'#':>2} {'mount':>7} {'|dt| mm':>8} {'|dR| deg':>8} {'max|z|':>6} {'rms mm':>7} "
           f"{'exp mm':>7} {'ratio':>6} {'solve s':>7} {'cpu s':>6} {'total s':>7} {'starts':>6}")
     for i in range(args.captures):
@@ -121,6 +163,9 @@ def present(args, params) -> dict:
         T_true = synth.default_mount_T_C_L() if i % 2 == 0 else synth.random_T_C_L(rng)
         cap = synth.simulate_capture(T_true, n_poses=args.poses, seed=int(rng.integers(2**31)),
                                      noise=noise, revolutions=args.revolutions)
+        if args.driver_check:
+            cap, _, dropped = driver_check(cap)
+            checked.append((dropped, cap["range_m"].size + dropped))
         c0 = time.process_time()
         res = calibrate(cap, params)
         cpu = time.process_time() - c0
@@ -157,6 +202,7 @@ def present(args, params) -> dict:
     print(f"solve time          median {np.median(solve):.3f} s, max {solve.max():.3f} s wall "
           f"(init + fit + covariance; target median <= 0.5 s); whole calibrate() CPU median "
           f"{np.median(cpu):.3f} s")
+    _print_checked(checked)
     return {"ours": {"dt": dt, "dR": dR, "inside": inside, "n": n}}
 
 
@@ -193,6 +239,7 @@ def clutter(args, params) -> dict:
     print(f"{'#':>2} {'ours mm':>8} {'deg':>7} {'oracle mm':>9} {'deg':>7} {'lines mm':>8} {'deg':>7} "
           f"{'vs orc mm':>9} {'deg':>7} {'max|z|':>6} {'aside %':>7} {'poses':>5} {'cpu s':>6}")
     lines_only = replace(params, select_rounds=0)
+    checked = []
     out = {k: {"dt": [], "dR": []} for k in ("ours", "oracle", "lines only")}
     inside = {"ours": 0, "lines only": 0}
     vs = []
@@ -202,6 +249,9 @@ def clutter(args, params) -> dict:
         opts = simcap.SimOptions(phantom=None, seed=1000 + i, board_lean_deg=10.0, pose_design="taught",
                                  n_poses=args.poses, revolutions=args.clutter_revolutions, T_C_L_true=T_true)
         cap, truth = simcap.simulate_calibration(opts)
+        if args.driver_check:
+            cap, truth, dropped = driver_check(cap, truth)
+            checked.append((dropped, cap["range_m"].size + dropped))
         c0 = time.process_time()
         res = calibrate(cap, params)
         cpu = time.process_time() - c0
@@ -236,6 +286,7 @@ def clutter(args, params) -> dict:
           f"{np.median(out['lines only']['dt']) / o_t:.2f}, {np.median(out['lines only']['dR']) / o_r:.2f}")
     print(f"ours from the oracle fit: median {np.median(vs[:, 0]):.3f} mm / {np.median(vs[:, 1]):.4f} deg, "
           f"max {vs[:, 0].max():.3f} mm / {vs[:, 1].max():.4f} deg (what the clutter still costs)")
+    _print_checked(checked)
     return {k: {"dt": np.array(r["dt"]), "dR": np.array(r["dR"]), "inside": inside.get(k), "n": n}
             for k, r in out.items()}
 
