@@ -274,7 +274,8 @@ def _clean_drops(raw: bytes, rng, what: str) -> dict:
 
 def report(res: dict) -> list[str]:
     lines = [f"{'decoder':10s} {'input':22s} {'emitted':>9s} {'wrong':>8s} {'wrong %':>8s} {'dist %':>7s} "
-             f"{'meta %':>7s} {'>3σ %':>7s} {'lost %':>7s} {'dropped':>7s} {'exc':>4s} {'hang':>4s} {'max feed ms':>11s} {'(wall)':>8s} {'mem +KB':>8s}"]
+             f"{'meta %':>7s} {'>3σ %':>7s} {'lost %':>7s} {'dropped':>7s} {'exc':>4s} {'hang':>4s} "
+             f"{'max feed ms':>11s} {'(wall)':>8s} {'mem +KB':>8s}"]
 
     def pct(r, k):
         return "-" if r.get(k) is None else f"{r[k]:.3f}"
@@ -293,6 +294,6 @@ def report(res: dict) -> list[str]:
                  "wrong: angle or distance differs from the true sample; dist %: of them, angle right and distance "
                  "wrong (the two bytes no check of the format covers); meta %: right but quality or start flag wrong; "
                  ">3σ %: wrong in the angle or by more than 3 sigma of the range noise; "
-                 "dropped: samples the plausibility check dropped; max feed ms: CPU time of the longest feed (its wall time "
-                 "beside)")
+                 "dropped: samples the plausibility check dropped; max feed ms: CPU time of the longest feed "
+                 "(its wall time beside)")
     return lines

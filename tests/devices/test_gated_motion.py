@@ -232,3 +232,22 @@ def test_a_stop_pressed_after_a_fault_the_phase_had_not_seen_names_the_fault(rob
     text = str(ei.value)
     assert text.startswith("the move to the target stopped: ") and "protective stop" in text.lower()
     assert text.endswith("(then stopped by the operator)") and "\n" not in text
+
+
+def test_a_stop_pressed_after_the_lidar_failed_names_the_lidar():
+    """A phase planning its next move reads no LiDAR: an unplug then is first seen by the
+    driver, and the operator's STOP must not hide it (the fault campaign's finding)."""
+    from types import SimpleNamespace
+
+    class Lidar:
+        def __init__(self, error):
+            self.error = error
+
+        def stats(self):
+            return SimpleNamespace(error=self.error)
+
+    aborted = acq.AcquisitionAborted("stopped by the operator")
+    gone = "/dev/ttyUSB0: the LiDAR stopped responding: read failed (EIO); check the USB cable"
+    assert acq.explain(aborted, None, Lidar(None)) == "stopped by the operator"
+    assert acq.explain(aborted, None, Lidar(gone)) == gone + " (then stopped by the operator)"
+    assert acq.explain(RuntimeError("another fault"), None, Lidar(gone)) == "another fault"

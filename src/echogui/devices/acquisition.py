@@ -158,10 +158,11 @@ def stopping_on_failure(robot: Robot, what: str):
         raise AcquisitionError(f"{what} stopped: {describe_fault(exc)}") from exc
 
 
-def explain(exc: Exception, robot: Robot | None = None) -> str:
-    """`describe_fault(exc)`, except for a STOP pressed while the robot had a fault the phase
-    had not seen yet (a dropped connection is noticed within the stale time, the operator is
-    often quicker): then the fault comes first, since it is what the operator must act on."""
+def explain(exc: Exception, robot: Robot | None = None, lidar=None) -> str:
+    """`describe_fault(exc)`, except for a STOP pressed while the robot or the LiDAR (`lidar`,
+    a devices.interfaces.Lidar) had a fault the phase had not seen yet (a dropped connection is
+    noticed within the stale time; a phase planning its next move reads no LiDAR; the operator
+    is often quicker): then the fault comes first, since it is what the operator must act on."""
     if isinstance(exc, AcquisitionAborted) and robot is not None:
         try:
             fault = robot.fault()
@@ -169,6 +170,13 @@ def explain(exc: Exception, robot: Robot | None = None) -> str:
             fault = None
         if fault is not None:
             return f"{describe_fault(fault)} (then stopped by the operator)"
+    if isinstance(exc, AcquisitionAborted) and lidar is not None:
+        try:
+            error = lidar.stats().error
+        except Exception:  # noqa: BLE001 - a LiDAR that cannot say has nothing to add
+            error = None
+        if error:
+            return f"{error} (then stopped by the operator)"
     return describe_fault(exc)
 
 

@@ -162,7 +162,7 @@ def calibrate_capture(robot: Robot, lidar: Lidar, envelope: SafetyEnvelope, pose
         raise PlanRefused(f"the calibration tour is refused before moving: {exc}", exc.reasons) from exc
     except Exception as exc:
         cls = AcquisitionAborted if isinstance(exc, AcquisitionAborted) else AcquisitionError
-        raise cls(f"calibration capture stopped before the first move: {explain(exc, robot)}") from exc
+        raise cls(f"calibration capture stopped before the first move: {explain(exc, robot, lidar)}") from exc
     try:
         if started_scan:
             lidar.start_scan()
@@ -200,7 +200,8 @@ def calibrate_capture(robot: Robot, lidar: Lidar, envelope: SafetyEnvelope, pose
         stop_robot(robot, exc)
         saved = session is not None and bool(tcp)
         cls = AcquisitionAborted if isinstance(exc, AcquisitionAborted) else AcquisitionError
-        raise cls(f"calibration capture stopped at pose {k + 1}/{K}: {explain(exc, robot)}" + _kept(tcp, K, saved),
+        raise cls(f"calibration capture stopped at pose {k + 1}/{K}: {explain(exc, robot, lidar)}"
+                  + _kept(tcp, K, saved),
                   partial=saved) from exc
     finally:
         if started_scan:
@@ -431,7 +432,7 @@ def sweep_capture(robot: Robot, lidar: Lidar, envelope: SafetyEnvelope, paths: l
         kept = (f"the {count} samples captured so far are saved, marked incomplete" if saved
                 else f"nothing was saved{note}" if count == 0 or session is None
                 else f"the {count} samples captured were not saved{note}")
-        msg = f"sweeps stopped {where[0]}: {explain(exc, robot)}; {kept}"
+        msg = f"sweeps stopped {where[0]}: {explain(exc, robot, lidar)}; {kept}"
         if isinstance(exc, PlanRefused) and not blocks:
             raise PlanRefused(msg, exc.reasons) from exc
         cls = AcquisitionAborted if isinstance(exc, AcquisitionAborted) else AcquisitionError
