@@ -16,10 +16,10 @@ true extrinsics, preprocessed, 'ours':
 - first look: the pass of core.first_look simulated first (its own seed), the chest found on
   it (core.first_look.chest_from_look; the envelope when it finds nothing plausible, counted),
   the sweeps over that chest;
-- previous: a first examination over the envelope (its own seed, method 'multiatlas': the
-  previous-examination path needs an atlas method's best atlas, which 'ours' does not name)
-  gives the chest its best atlas' landmarks span (planning.chest_from_body, as
-  workflow.sweeps.chest_from_session).
+- previous: a first examination over the envelope (its own seed, method 'multiatlas') gives
+  the chest its best atlas' landmarks span (planning.chest_from_body, as
+  workflow.sweeps.chest_from_session does for an atlas method; for 'ours' the app takes the
+  levels from the fitted chest model's region instead, not measured here).
 Prints per trial and as medians: the swept length (both sweeps), e_par of p_S, and whether the
 true chest (8 cm below the xiphisternal junction to 3 cm above the higher sternoclavicular
 joint, the atlases' crop) lies within the sweeps' scan-plane range; and the first look's robot
@@ -200,7 +200,7 @@ def main() -> None:
         seed = 1000 * i + 2
         region, info, _t, _p = look(opts, 1000 * i + 3)
         look_paths = default_paths if region is None else sweeps_over(region, args.speed_m_s)
-        # the previous examination's chest needs an atlas method's best atlas (chest_from_session)
+        # the previous examination's chest from an atlas method's best atlas (chest_from_session)
         e1, reg, pre, _ = examine(opts, 1000 * i + 1, default_paths, templates, exclude, method="multiatlas")
         atlas = reg.info.get("best_atlas")
         T = np.asarray(reg.T_B_template, float)

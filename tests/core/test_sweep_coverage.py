@@ -75,8 +75,31 @@ def test_a_previous_session_gives_the_chest_its_atlas_found(tmp_path):
     assert "female_average" in found.summary() and found.info["session"] == str(s.path)
     s2 = Session.create(tmp_path, name="paper")
     s2.save_pose({**pose, "method": "paper", "registration_info": {}})
-    with pytest.raises(InputError, match="atlas method"):
+    with pytest.raises(InputError, match="no atlas or chest model fit"):
         chest_from_session(s2.path, planning.DEFAULT_LAYOUT)
+
+
+def test_a_previous_session_of_ours_gives_the_chest_its_model_fit(tmp_path):
+    # the default method names no atlas: the fitted chest model's region (cut 12 cm below the
+    # xiphisternal junction and 4 cm above the sternoclavicular joints) gives their levels
+    from echogui.core import shape_model
+
+    region = shape_model.load_members().region
+    assert region["below_xiphoid_m"] == 0.12 and region["above_clavicle_m"] == 0.04
+    T = np.eye(4)
+    T[:3, 3] = NOMINAL.center_B + [0.0, 0.02, 0.0]
+    v = np.c_[np.zeros(50), np.linspace(-0.20, 0.16, 50), np.zeros(50)] + T[:3, 3]   # head axis = {B} y here
+    s = Session.create(tmp_path)
+    s.save_pose({"probe_point_m": [0, 0, 0], "probe_normal": [0, 0, 1], "probe_pose": np.eye(4).tolist(),
+                 "template": "male", "scale": 1.0, "fitness": 0.9, "inlier_rmse_m": 0.003, "elapsed_s": 1.0,
+                 "converged": True, "method": "ours", "T_B_template": T.tolist(),
+                 "registration_info": {"shape_model": {"used": True, "vertices_B": v.tolist(), "T_B_P": T.tolist()}}})
+    found = chest_from_session(s.path, planning.DEFAULT_LAYOUT)
+    xs, sc = T[:3, 3] + [0, -0.20 + 0.12, 0], T[:3, 3] + [0, 0.16 - 0.04, 0]
+    want, _ = planning.chest_from_body(NOMINAL, {"xiphisternal_junction": xs, "sternoclavicular_joint_left": sc})
+    assert found.region.length_m == pytest.approx(want.length_m)
+    assert np.allclose(found.region.center_B, want.center_B)
+    assert "chest model fit" in found.summary()
 
 
 def test_the_gate_approves_the_shorter_sweeps_planned_over_a_previous_chest(tmp_path):

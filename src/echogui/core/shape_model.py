@@ -110,6 +110,7 @@ class Members:
     gender: np.ndarray                  # (n,)
     vertex_index: np.ndarray            # (m,)
     vectors: np.ndarray                 # (n, 3m + 3): region vertices then the PMI, {P}, metres
+    region: dict = field(default_factory=dict)  # how the region was cut (members.json 'region')
 
 
 _CACHE: dict = {}
@@ -133,7 +134,7 @@ def load_members(directory: Path | None = None) -> Members:
             idx = z["vertex_index"].astype(np.int64)
             vec = z["quanta"].astype(np.float64) * float(meta["quantum_m"])
             out = Members(tuple(str(n) for n in z["names"]), tuple(str(s) for s in z["sex"]),
-                          z["gender"].astype(float), idx, vec)
+                          z["gender"].astype(float), idx, vec, dict(meta.get("region") or {}))
     except (OSError, KeyError, ValueError) as exc:
         raise InputError(f"cannot read the chest shape model ({exc}); regenerate it with "
                          "tools/make_shape_model.py", path) from None
@@ -142,6 +143,20 @@ def load_members(directory: Path | None = None) -> Members:
     with _LOCK:
         _CACHE[key] = out
     return out
+
+
+def region_landmarks(vertices_B, T_B_P, region: dict) -> dict[str, np.ndarray]:
+    """Where a fitted chest's region says the xiphisternal junction and the sternoclavicular
+    joints lie ({B}, on the fitted chest's centre line): the region runs from
+    ``region['below_xiphoid_m']`` below the one to ``region['above_clavicle_m']`` above the
+    other along the chest's head axis ({P} y mapped by T_B_P), so its ends give their levels."""
+    V, T = np.asarray(vertices_B, float), np.asarray(T_B_P, float)
+    head, c = T[:3, 1] / np.linalg.norm(T[:3, 1]), T[:3, 3]
+    s = V @ head
+    at = lambda level: c + head * (level - c @ head)  # noqa: E731
+    sc = at(float(s.max()) - float(region["above_clavicle_m"]))
+    return {"xiphisternal_junction": at(float(s.min()) + float(region["below_xiphoid_m"])),
+            "sternoclavicular_joint_left": sc, "sternoclavicular_joint_right": sc}
 
 
 def chest_model(params: ShapeModelParams = ShapeModelParams(), exclude=(), sexes=(),

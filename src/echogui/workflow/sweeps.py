@@ -10,7 +10,7 @@ from typing import Callable
 
 import numpy as np
 
-from echogui.core import planning
+from echogui.core import planning, shape_model
 from echogui.core.reconstruction import RawCloud, ReconstructionParams, reconstruct
 from echogui.core.session import Session
 from echogui.core.sweep_capture import SweepCapture
@@ -103,14 +103,16 @@ class FoundChest:
             return (f"chest {1000 * self.info['length_m']:.0f} mm long the first look found (clavicles at "
                     f"{100 * self.info['clavicle_P_m']:.0f} cm, xiphoid at {100 * self.info['xiphoid_P_m']:.0f} cm "
                     f"along the bed{raised})")
+        source = self.info.get("source") or f"atlas {self.info['atlas']}"
         return (f"chest {1000 * self.info['length_m']:.0f} mm long from the examination {self.info['session']} "
-                f"(atlas {self.info['atlas']}{raised})")
+                f"({source}{raised})")
 
 
 def chest_from_session(path, layout: planning.WorkcellLayout) -> FoundChest:
     """The chest found by a previous examination of the same patient (a session folder with a
-    pose from an atlas method: its best atlas' landmarks mapped into {B} by the fit's
-    similarity T_B_template; its cleaned cloud for the chest top), for shorter sweeps
+    converged pose: from an atlas method, its best atlas' landmarks mapped into {B} by the
+    fit's similarity T_B_template; from 'ours', the levels the fitted chest model's region
+    gives, `core.shape_model.region_landmarks`; its cleaned cloud for the chest top), for shorter sweeps
     (planning.chest_from_body). Raises InputError or ValueError when the session has none."""
     from echogui.core.errors import InputError
     from echogui.core.io import read_cloud_ply
@@ -120,16 +122,22 @@ def chest_from_session(path, layout: planning.WorkcellLayout) -> FoundChest:
     if not session.has("pose"):
         raise InputError("no pose in this session", session.path)
     pose = session.load_pose()
-    atlas = (pose.get("registration_info") or {}).get("best_atlas")
-    if not atlas or pose.get("T_B_template") is None:
-        raise InputError(f"its pose was not found by an atlas method (method {pose.get('method')!r})", session.path)
+    info = pose.get("registration_info") or {}
+    atlas, model = info.get("best_atlas"), info.get("shape_model") or {}
     if not pose.get("converged"):
         raise InputError("its pose did not converge", session.path)
-    T = np.asarray(pose["T_B_template"], float)
-    lm = {k: T[:3, :3] @ v + T[:3, 3] for k, v in phantom_landmarks(atlas).items()}
+    if atlas and pose.get("T_B_template") is not None:
+        T = np.asarray(pose["T_B_template"], float)
+        lm = {k: T[:3, :3] @ v + T[:3, 3] for k, v in phantom_landmarks(atlas).items()}
+    elif model.get("used") and model.get("vertices_B") is not None and model.get("T_B_P") is not None:
+        # 'ours': the fitted chest model's region, cut at known distances from the landmarks
+        lm = shape_model.region_landmarks(model["vertices_B"], model["T_B_P"], shape_model.load_members().region)
+        atlas = None
+    else:
+        raise InputError(f"its pose has no atlas or chest model fit (method {pose.get('method')!r})", session.path)
     body = read_cloud_ply(session.file("clean_cloud"))[0] if session.has("clean_cloud") else None
     region, info = planning.chest_from_body(planning.chest_region(layout), lm, body)
-    info.update(session=str(session.path), atlas=str(atlas))
+    info.update(session=str(session.path), atlas=atlas or "", source=f"atlas {atlas}" if atlas else "its chest model fit")
     return FoundChest(region, info)
 
 
