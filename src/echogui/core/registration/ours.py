@@ -6,9 +6,9 @@ scan shows, from starts the scan's own geometry gives.
 2. Starts: the model's mean chest laid on the bed plane, its midline on the trunk's, turned
    by the yaw, at head-axis positions every ``start_step_m`` along the trunk and at lateral
    offsets, dropped onto the scan beneath it (a large build's chest is far higher above the
-   bed than the members' median); each refined by a
-   fit of the mean shape on a coarse copy of the scan and scored by the model's truncated
-   distance to the scan.
+   bed than the members' median); each refined by a fit of the mean shape (``coarse_modes``
+   directions) on a coarse copy of the scan and scored by the model's truncated distance to
+   the scan. The starts, and step 3's stiff fits, run on ``threads`` threads.
 3. The best ``refine`` distinct starts are fitted by a stiff model (``locate_modes``
    directions: it decides where the chest is); the best of those by score plus fit cost
    (``locate_cost_weight_m``) is given the full model
@@ -185,6 +185,7 @@ def register_ours(template, cands, ctx: ScanContext, params: RegistrationParams)
     # along the trunk (measured: it made a 9 cm slide score better than the right place)
     t0 = time.perf_counter()
     stiff = model.truncated(op.locate_modes)
+
     def locate(vc, T):
         """One refined start's stiff fit: (its Attempt, its entry for `located` or None)."""
         try:
