@@ -102,3 +102,5 @@ def test_the_swept_envelope_is_coloured_by_the_verdict_and_follows_the_arm():
         assert np.allclose(pts[np.argmin(np.linalg.norm(pts - robot.skeleton(q)[-1], axis=1))],
                            robot.skeleton(q)[-1])
     assert robot.swept_envelope([]) == []
+    lines_only = {g.suffix for g in robot.swept_envelope([(Q, True), (Q[:10], False)], surfaces=False)}
+    assert lines_only == {"_ok_lines", "_bad_lines"}   # a long tour: no translucent surfaces

@@ -127,13 +127,16 @@ def _resample(Q: np.ndarray, n: int) -> np.ndarray:
 
 
 def swept_envelope(motions, samples: int = 16, ghosts: int = 5,
-                   tcp_offset_m: float = kin.DEFAULT_TCP_OFFSET_M) -> list[Glyph]:
+                   tcp_offset_m: float = kin.DEFAULT_TCP_OFFSET_M, surfaces: bool = True) -> list[Glyph]:
     """A plan as the space the arm sweeps: for each link (shoulder to TCP) the surface its
     centre line traces over the motion, the arm's outline at a few instants, and the paths of
     elbow, wrist and TCP; green where the gate approved the motion, red where it refused it.
     Opaque lines plus one translucent surface per verdict (one extra render pass, not one per
     motion). `motions`: (q_path (n,6), approved) pairs, or objects with those attributes
-    (`workflow.preview.PlannedPath`)."""
+    (`workflow.preview.PlannedPath`). `surfaces=False` draws the lines only: a tour of many
+    hops overlaps its translucent surfaces many times over, which software rendering pays for
+    on every frame (the calibration tour: 54-88 ms a frame, the arm drawn at 4.9 Hz, against
+    18 ms / 9.6 Hz without it; benchmarks/robot_view.py)."""
     pairs = [(np.asarray(m[0] if isinstance(m, tuple) else m.q_path, float).reshape(-1, 6),
               bool(m[1] if isinstance(m, tuple) else m.approved)) for m in motions]
     out: list[Glyph] = []
@@ -162,7 +165,7 @@ def swept_envelope(motions, samples: int = 16, ghosts: int = 5,
                 lines.append([n] + [n_pts + 8 * i + j for i in range(n)])
             n_pts += 8 * n
         P = np.vstack(pts)
-        if tris:
+        if tris and surfaces:
             out.append(Glyph(f"_{tag}_sweep", pv.PolyData(P, faces=np.asarray(tris).ravel()),
                              {"color": colour, "opacity": 0.25}))
         out.append(Glyph(f"_{tag}_lines", pv.PolyData(P, lines=np.concatenate([np.asarray(x) for x in lines])),

@@ -299,12 +299,13 @@ class Scene:
             self._headlight = light
 
     @scene_locked
-    def show_motion_plan(self, motions: list, reasons: tuple[str, ...] = ()) -> None:
+    def show_motion_plan(self, motions: list, reasons: tuple[str, ...] = (), surfaces: bool = True) -> None:
         """A plan before it moves: the arm's swept envelope, green where the gate approved a
-        motion and red where it refused it (`drawing.robot.PlannedMotion`s)."""
+        motion and red where it refused it (`drawing.robot.PlannedMotion`s); `surfaces=False`
+        its lines only (a long tour: see `drawing.robot.swept_envelope`)."""
         self.clear_layer("plan")
         if motions:
-            self._add_glyphs("plan", robot_drawing.swept_envelope(list(motions)))
+            self._add_glyphs("plan", robot_drawing.swept_envelope(list(motions), surfaces=surfaces))
 
     # --- live points ------------------------------------------------------------------
     def clear_live_points(self) -> None:

@@ -196,7 +196,8 @@ class CalibratePage(Page):
         preview = self.tours.get(key)
         if self.viewport is None or preview is None:
             return
-        self.viewport.show_motion_plan(preview.paths)
+        # lines only: the tour's many overlapping surfaces halved the frame rate of the arm
+        self.viewport.show_motion_plan(preview.paths, surfaces=False)
         self.viewport.set_visible("plan", True)
         if preview.paths:
             show, radius = plan_view(preview.paths)
