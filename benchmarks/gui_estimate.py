@@ -30,7 +30,7 @@ TARGET_S = 1.0
 
 # the one re-exec under a virtual screen (tools/screenshots.py)
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-from screenshots import reexec_under_xvfb  # noqa: E402
+from screenshots import app_settings, reexec_under_xvfb, show_window  # noqa: E402
 
 
 def simulated_session(parent: Path, phantom: str):
@@ -58,20 +58,9 @@ def main(argv=None) -> int:
 
     estimator = EstimatorService().start()  # as echogui's launch does: before Qt and the window
     tmp = Path(tempfile.mkdtemp(prefix="echogui-bench-"))
-    from PySide6.QtCore import QSettings
-    from PySide6.QtWidgets import QApplication
-
-    QSettings.setPath(QSettings.IniFormat, QSettings.UserScope, str(tmp / "settings"))
-    app = QApplication.instance() or QApplication(sys.argv[:1])
-    from echogui.gui.main_window import MainWindow
-    from echogui.gui.settings import load_settings
-
-    settings = load_settings()
-    settings.sessions_dir = str(tmp / "sessions")
+    app, settings = app_settings(tmp)
     session = simulated_session(tmp / "sessions", args.phantom)
-    w = MainWindow(settings, estimator=estimator)
-    w.resize(1600, 1000)
-    w.show()
+    w = show_window(settings, estimator=estimator)
     assert w.open_session(session.path)
     c, est = w.controller, w.pages["estimate"]
     if not estimator.wait_ready(120.0):

@@ -42,6 +42,9 @@ import tempfile  # noqa: E402
 from collections import defaultdict  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+from screenshots import reexec_under_xvfb  # noqa: E402
+
 TARGETS_S = {"fresh": 45.0, "stored": 30.0}
 
 # progress stage text -> the bucket it is reported in
@@ -59,15 +62,6 @@ BUCKETS = [
     (r"^(sweeps complete|reconstructing)", "sweeps: save + reconstruct"),
     (r"^moving", "move to pre-contact"),
 ]
-
-
-def reexec_under_xvfb() -> None:
-    if os.environ.get("DISPLAY") or os.environ.get("ECHOGUI_BENCH_XVFB"):
-        return
-    env = dict(os.environ, ECHOGUI_BENCH_XVFB="1")
-    env.pop("QT_QPA_PLATFORM", None)
-    sys.exit(subprocess.call(["xvfb-run", "-a", "-s", "-screen 0 1920x1080x24 -noreset", sys.executable,
-                              *sys.argv], env=env))
 
 
 class StageClock:

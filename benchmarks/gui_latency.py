@@ -36,7 +36,7 @@ TARGET_P99_MS = 50.0
 
 # the one re-exec under a virtual screen (tools/screenshots.py), with the offline session
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-from screenshots import offline_session, reexec_under_xvfb  # noqa: E402
+from screenshots import app_settings, offline_session, reexec_under_xvfb, show_window  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -51,21 +51,12 @@ def main(argv=None) -> int:
     reexec_under_xvfb()
 
     tmp = Path(tempfile.mkdtemp(prefix="echogui-bench-"))
-    from PySide6.QtCore import QElapsedTimer, QSettings, QTimer
-    from PySide6.QtWidgets import QApplication
+    from PySide6.QtCore import QElapsedTimer, QTimer
 
-    QSettings.setPath(QSettings.IniFormat, QSettings.UserScope, str(tmp / "settings"))
-    app = QApplication.instance() or QApplication(sys.argv[:1])
-
-    from echogui.gui.main_window import MainWindow
-    from echogui.gui.settings import load_settings
     from echogui.gui.workers import TaskRunner
 
-    settings = load_settings()
-    settings.sessions_dir = str(tmp / "sessions")
-    w = MainWindow(settings)
-    w.resize(1600, 1000)
-    w.show()
+    app, settings = app_settings(tmp)
+    w = show_window(settings)
     session = offline_session(tmp / "sessions")
     assert w.open_session(session.path)
     raw = w.controller.raw_points

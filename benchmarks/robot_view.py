@@ -40,7 +40,7 @@ TARGET_ARM_HZ = 10.0
 
 # the one re-exec under a virtual screen (tools/screenshots.py), with the offline session
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-from screenshots import offline_session, reexec_under_xvfb  # noqa: E402
+from screenshots import app_settings, offline_session, reexec_under_xvfb, show_window  # noqa: E402
 
 
 def drive_arm(devices, stop: threading.Event, speed_rad_s: float = 0.6) -> int:
@@ -75,21 +75,12 @@ def main(argv=None) -> int:
     reexec_under_xvfb()
 
     tmp = Path(tempfile.mkdtemp(prefix="echogui-robot-view-"))
-    from PySide6.QtCore import QElapsedTimer, QSettings, QTimer
-    from PySide6.QtWidgets import QApplication
+    from PySide6.QtCore import QElapsedTimer, QTimer
 
-    QSettings.setPath(QSettings.IniFormat, QSettings.UserScope, str(tmp / "settings"))
-    app = QApplication.instance() or QApplication(sys.argv[:1])
-
-    from echogui.gui.main_window import MainWindow
-    from echogui.gui.settings import load_settings
     from echogui.gui.workers import TaskRunner
 
-    settings = load_settings()
-    settings.sessions_dir = str(tmp / "sessions")
-    w = MainWindow(settings)
-    w.resize(1600, 1000)
-    w.show()
+    app, settings = app_settings(tmp)
+    w = show_window(settings)
     raw = offline_session(tmp / "offline").load_raw_cloud().points
     c = w.controller
 

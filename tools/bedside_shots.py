@@ -23,7 +23,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tools"))
-from screenshots import Shooter, offline_calibration, reexec_under_xvfb  # noqa: E402
+from screenshots import Shooter, app_settings, offline_calibration, reexec_under_xvfb, show_window  # noqa: E402
 
 
 def approachable_target(c, pts, aim):
@@ -57,20 +57,9 @@ def main(argv=None) -> int:
     for old in out.glob("*.png"):
         old.unlink()
     tmp = Path(tempfile.mkdtemp(prefix="echogui-bedside-shots-"))
-    from PySide6.QtCore import QSettings
-    from PySide6.QtWidgets import QApplication
-
-    QSettings.setPath(QSettings.IniFormat, QSettings.UserScope, str(tmp / "settings"))
-    app = QApplication.instance() or QApplication(sys.argv[:1])
-    from echogui.gui.main_window import MainWindow
-    from echogui.gui.settings import load_settings
-
-    settings = load_settings()
-    settings.sessions_dir = str(tmp / "sessions")
+    app, settings = app_settings(tmp)
     settings.last_calibration = str(offline_calibration(tmp))
-    w = MainWindow(settings)
-    w.resize(1600, 1000)
-    w.show()
+    w = show_window(settings)
     sh = Shooter(app, w, out)
     c, wz, v = w.controller, w.wizard, w.viewport
     try:

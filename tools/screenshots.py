@@ -44,6 +44,31 @@ def reexec_under_xvfb() -> None:
     sys.exit(subprocess.call(cmd, env=env))
 
 
+def app_settings(tmp: Path):
+    """The Qt application and the app's settings for a run kept in `tmp` (QSettings in
+    tmp/settings, sessions under tmp/sessions): the screenshot tools' and GUI benchmarks'."""
+    from PySide6.QtCore import QSettings
+    from PySide6.QtWidgets import QApplication
+
+    QSettings.setPath(QSettings.IniFormat, QSettings.UserScope, str(tmp / "settings"))
+    app = QApplication.instance() or QApplication(sys.argv[:1])
+    from echogui.gui.settings import load_settings
+
+    settings = load_settings()
+    settings.sessions_dir = str(tmp / "sessions")
+    return app, settings
+
+
+def show_window(settings, **kwargs):
+    """The operator window on these settings, 1600 x 1000, shown."""
+    from echogui.gui.main_window import MainWindow
+
+    w = MainWindow(settings, **kwargs)
+    w.resize(1600, 1000)
+    w.show()
+    return w
+
+
 class Shooter:
     def __init__(self, app, window, out: Path):
         self.app, self.window, self.out = app, window, out
@@ -57,6 +82,18 @@ class Shooter:
             if time.monotonic() >= end:
                 return
             time.sleep(0.01)
+
+    def connect(self, failed_shot: str | None = None) -> None:
+        """Connect on the Connect page and wait for it; a failure photographed (`failed_shot`)
+        and raised."""
+        w = self.window
+        c = w.controller
+        w.pages["connect"].connect_button.click()
+        self.wait(lambda: c.connected or "connect" in c.failures, 90, "connect")
+        if not c.connected:
+            if failed_shot:
+                self.shot(failed_shot)
+            raise RuntimeError(f"connect failed: {c.failures}")
 
     def wait(self, cond, timeout_s: float, what: str) -> None:
         end = time.monotonic() + timeout_s
@@ -131,11 +168,7 @@ def run_live(sh: Shooter, tmp: Path) -> None:
     w = sh.window
     c, wz = w.controller, w.wizard
     sh.shot("connect")
-    w.pages["connect"].connect_button.click()
-    sh.wait(lambda: c.connected or "connect" in c.failures, 90, "connect")
-    if not c.connected:
-        sh.shot("connect-failed")
-        raise RuntimeError(f"connect failed: {c.failures}")
+    sh.connect(failed_shot="connect-failed")
     sh.wait(lambda: w.status_area.last_snapshot is not None, 10, "status")
     sh.pump(1.0)
     sh.shot("connected")
@@ -352,10 +385,7 @@ def run_calibration_check(sh: Shooter) -> None:
     """The fast calibration, then the quick check of it: passed, and failed with the LiDAR moved."""
     w = sh.window
     c, wz = w.controller, w.wizard
-    w.pages["connect"].connect_button.click()
-    sh.wait(lambda: c.connected or "connect" in c.failures, 90, "connect")
-    if not c.connected:
-        raise RuntimeError(f"connect failed: {c.failures}")
+    sh.connect()
     wz.next()
     cal = w.pages["calibrate"]
     cal.board_placed.setChecked(True)
@@ -396,10 +426,7 @@ def run_first_look(sh: Shooter, tmp: Path) -> None:
     w.settings.phantom = "tune:0:0"
     w.settings.last_calibration = str(offline_calibration(tmp))
     w.apply_settings(w.settings)
-    w.pages["connect"].connect_button.click()
-    sh.wait(lambda: c.connected or "connect" in c.failures, 90, "connect")
-    if not c.connected:
-        raise RuntimeError(f"connect failed: {c.failures}")
+    sh.connect()
     wz.next()
     cal = w.pages["calibrate"]
     cal.board_placed.setChecked(True)
@@ -449,20 +476,9 @@ def main(argv=None) -> int:
         if not args.clutter:
             old.unlink()
     tmp = Path(tempfile.mkdtemp(prefix="echogui-shots-"))
-    from PySide6.QtCore import QSettings
-    from PySide6.QtWidgets import QApplication
-
-    QSettings.setPath(QSettings.IniFormat, QSettings.UserScope, str(tmp / "settings"))
-    app = QApplication.instance() or QApplication(sys.argv[:1])
-    from echogui.gui.main_window import MainWindow
-    from echogui.gui.settings import load_settings
-
-    settings = load_settings()
-    settings.sessions_dir = str(tmp / "sessions")
+    app, settings = app_settings(tmp)
     settings.evaluation_mode = True
-    window = MainWindow(settings)
-    window.resize(1600, 1000)
-    window.show()
+    window = show_window(settings)
     sh = Shooter(app, window, out)
     sh.pump(0.5)
     try:
