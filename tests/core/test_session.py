@@ -163,6 +163,7 @@ def test_a_missing_or_malformed_checksum_is_a_problem_not_a_skipped_check(tmp_pa
     (lambda p: p.update(probe_point_m=[1e9, 0.0, 0.0]), "from the robot base"),
     (lambda p: p.update(probe_pose=(2 * np.eye(4)).tolist()), "not a rigid"),
     (lambda p: p.update(converged="yes"), "converged"),
+    (lambda p: p.update(template=3), "template"),
     (lambda p: p.update(probe_point_m="here"), "probe_point_m"),
 ])
 def test_a_pose_the_app_could_move_to_wrongly_does_not_open(tmp_path, change, message):

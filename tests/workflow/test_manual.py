@@ -35,6 +35,15 @@ def test_the_pose_is_the_probe_pose_of_the_nearest_scan_point():
     assert "template / scale / fitness" not in dict(pose_rows(pose, None))
 
 
+def test_a_manual_pose_with_no_estimate_behind_it_opens_in_its_session(tmp_path):
+    # the report and the offline window read it through the session's pose check
+    from echogui.core.session import Session
+
+    s = Session.create(tmp_path)
+    s.save_pose(manual_pose(cap(), cap()[400]))
+    assert Session.open(s.path).load_pose()["template"] is None
+
+
 def test_it_keeps_what_it_replaced_and_passes_the_session_check(tmp_path):
     pts = cap()
     est = {"method": "ours", "template": "female", "scale": 0.95, "fitness": 0.41, "inlier_rmse_m": 0.009,

@@ -456,8 +456,9 @@ def check_pose(pose: dict, path) -> None:
         raise InputError("pose: 'probe_pose' is not a rigid transform", path)
     if not isinstance(pose["converged"], bool):
         raise InputError("pose: 'converged' must be true or false", path)
-    if not isinstance(pose["template"], str):
-        raise InputError("pose: 'template' must be a string", path)
+    # null, as the numbers below, when no template was fitted (a manual pose with no estimate)
+    if pose["template"] is not None and not isinstance(pose["template"], str):
+        raise InputError("pose: 'template' must be a string or null", path)
     for key in ("scale", "fitness", "inlier_rmse_m", "elapsed_s"):
         v = pose[key]
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))):
