@@ -83,11 +83,10 @@ from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
 import json
 import sys
 import time
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -335,11 +334,11 @@ def run_surface(phantoms, templates, args):
 
 def _ours_params(items: list[str]) -> OursParams:
     """OursParams with FIELD=VALUE overrides (floats, ints or tuples of floats as the field is)."""
-    fields = {f.name: f for f in dataclasses.fields(OursParams)}
+    known = {f.name for f in fields(OursParams)}
     over = {}
     for item in items:
         name, _, value = item.partition("=")
-        if name not in fields or not value:
+        if name not in known or not value:
             raise SystemExit(f"--ours-set: not FIELD=VALUE with an OursParams field: {item!r}")
         kind = type(getattr(OursParams(), name))
         over[name] = tuple(float(v) for v in value.split(",")) if kind is tuple else kind(value)

@@ -79,15 +79,16 @@ def _score(Y, T, footprint, pts, nrm, tree, cap, occlusion_m) -> float:
     return float(np.sqrt(np.mean(r1 ** 2) + (np.mean(r2 ** 2) if len(r2) else cap ** 2)))
 
 
-def _drop_height(Y, pts, across_tree, left, head, anterior, radius_m) -> float:
-    """How far to move the model's vertices Y along anterior to meet the scan beneath them:
+def _drop_height(Y, pts, across_tree, frame, radius_m) -> float:
+    """How far to move the model's vertices Y along the trunk's anterior axis to meet the scan
+    beneath them (`across_tree`: the scan's points in the trunk's left / head plane):
     the median, over vertices with a scan point within `radius_m` across, of the nearest such
     point's height minus the vertex's (0 when fewer than a tenth of the vertices have one)."""
-    d, j = across_tree.query(np.c_[Y @ left, Y @ head], distance_upper_bound=radius_m)
+    d, j = across_tree.query(np.c_[Y @ frame.left, Y @ frame.head], distance_upper_bound=radius_m)
     ok = np.isfinite(d)
     if ok.sum() < 0.1 * len(Y):
         return 0.0
-    return float(np.median(pts[j[ok]] @ anterior - Y[ok] @ anterior))
+    return float(np.median((pts[j[ok]] - Y[ok]) @ frame.anterior))
 
 
 def _plausible(T, frame, op, heights) -> str:
@@ -139,15 +140,13 @@ def register_ours(template, cands, ctx: ScanContext, params: RegistrationParams)
     # reach, which it was not from the members' height (shipped female_heavy_large: 7 cm low;
     # mean e_par on tune / validate: 9.9 / 21.3 -> 10.5 / 21.0 mm; on the shipped phantoms, with
     # the bed-plane fix of core.preprocessing: 27.5 / 147 mm mean / worst -> 7.5 / 12.8 mm)
-    left = np.cross(frame.head, frame.anterior)
-    across = np.c_[coarse_pts @ left, coarse_pts @ frame.head]
-    across_tree = cKDTree(across)
+    across_tree = cKDTree(np.c_[coarse_pts @ frame.left, coarse_pts @ frame.head])
 
     def start(vc, lat):
         """One start's coarse fit: (its Attempt, its entry for `scored` or None)."""
         T0 = _pose(frame, vc, height, lat)
         T0[:3, 3] += frame.anterior * _drop_height(model.mean @ T0[:3, :3].T + T0[:3, 3], coarse_pts, across_tree,
-                                                   left, frame.head, frame.anterior, op.coarse_distance_m)
+                                                   frame, op.coarse_distance_m)
         where = f"chest at {vc * 100:+.0f} cm, lateral {lat * 100:+.0f} cm"
         try:
             f = sm.fit(coarse_model, coarse_pts, coarse_nrm, T0, None, sp, tree=coarse_tree,
