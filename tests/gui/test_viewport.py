@@ -54,7 +54,7 @@ def test_blocks_coalesce_into_few_frames_and_every_point_counts(view, qtbot):
     assert v.live_point_count == 75000
     qtbot.wait(500)
     frames = v.render_count - before
-    assert 1 <= frames <= 6  # at most max_render_hz (10 Hz) over 0.5 s, not one per block
+    assert 1 <= frames <= 7  # at most max_render_hz (12 Hz) over 0.5 s, not one per block
     qtbot.waitUntil(lambda: not v._frame_busy, timeout=3000)
     v.render_immediately()
     shown = _shown(v)

@@ -25,11 +25,14 @@ import os
 import time
 
 import numpy as np
-from PySide6.QtCore import QTimer, Signal, Slot
+from PySide6.QtCore import Qt, QTimer, Signal, Slot
 from PySide6.QtWidgets import QVBoxLayout, QWidget
 
 from echogui.drawing.scene import Scene
 from echogui.gui.vtk_view import RenderThread, ViewPlotter
+
+
+IDLE_PER_FRAME = 2.0  # the render thread's idle time after a frame, in frame durations
 
 
 class Viewport(QWidget, Scene):
@@ -39,7 +42,7 @@ class Viewport(QWidget, Scene):
     point_picked = Signal(object)
 
     def __init__(self, parent: QWidget | None = None, max_display_points: int = 15000,
-                 max_render_hz: float = 10.0, render_thread: bool | None = None):
+                 max_render_hz: float = 12.0, render_thread: bool | None = None):
         super().__init__(parent)
         if render_thread is None:
             render_thread = os.environ.get("ECHOGUI_VIEWPORT_THREAD", "1").strip() not in ("0", "no", "off")
@@ -57,8 +60,11 @@ class Viewport(QWidget, Scene):
         self._render_timer = QTimer(self)
         self._render_timer.setObjectName("viewport-render-timer")
         self._render_timer.setSingleShot(True)
-        self._min_interval_ms = int(1000 / max_render_hz)
-        self._render_timer.setInterval(self._min_interval_ms)
+        # precise: a coarse timer may fire 5 % late, which alone took the drawn arm below 10 Hz
+        self._render_timer.setTimerType(Qt.TimerType.PreciseTimer)
+        self._min_interval_s = 1.0 / max_render_hz
+        self._last_hand_off = 0.0  # perf_counter of the last frame handed to the thread
+        self._last_frame_end = 0.0  # and of its end (written on the render thread)
         self._render_timer.timeout.connect(self._hand_off)
         self.last_render_s = 0.0
         self.render_count = 0
@@ -80,16 +86,29 @@ class Viewport(QWidget, Scene):
 
     # --- rendering ------------------------------------------------------------------
     # Every change marks the view dirty; a single-shot timer hands the frame to the render
-    # thread at most max_render_hz times a second, and never sooner than twice the last
-    # frame's duration after it (the frames, on the cores the LiDAR and robot threads need
-    # too, take at most ~1/3 of the time). Changes that arrive at sensor rate (live points,
-    # the TCP pose) are not written into VTK when they arrive but at the hand-off, when the
-    # render thread is idle: the GUI thread never waits for a frame on that path.
+    # thread at most max_render_hz times a second (counted from the last hand-off, so the
+    # signals' own latency does not lower the rate), and never sooner than twice the last
+    # frame's duration after its end (the frames, on the cores the LiDAR and robot threads
+    # need too, take at most ~1/3 of the time). Both waits are counted when the timer starts:
+    # restarting the whole interval when a change came after the frame's end held the drawn
+    # arm at 9.5 Hz with 30 ms frames (11 Hz now, benchmarks/robot_view.py). Changes that
+    # arrive at sensor rate (live points, the TCP pose) are not written into VTK when they
+    # arrive but at the hand-off, when the render thread is idle: the GUI thread never waits
+    # for a frame on that path.
     def request_render(self) -> None:
         self._dirty = True
         if self._closed or self._frame_busy or self._render_timer.isActive():
             return  # a frame being drawn: _on_frame_done schedules the next one
-        self._render_timer.start()
+        self._schedule()
+
+    def _schedule(self) -> None:
+        """Start the hand-off timer for what is left of both waits (the rate's, from the last
+        hand-off, and the idle time's, from the last frame's end), computed now: a change that
+        arrives after the frame is done must not wait the whole interval again."""
+        now = time.perf_counter()
+        wait_s = max(self._min_interval_s - (now - self._last_hand_off),
+                     IDLE_PER_FRAME * self.last_render_s - (now - self._last_frame_end), 0.0)
+        self._render_timer.start(int(1000.0 * wait_s))
 
     @Slot()
     def _hand_off(self) -> None:
@@ -100,6 +119,7 @@ class Viewport(QWidget, Scene):
         self._dirty = False
         self._frame_busy = True
         self.render_count += 1
+        self._last_hand_off = time.perf_counter()
         if self._thread is None:  # ECHOGUI_VIEWPORT_THREAD=0: the frame on this thread
             try:
                 self._draw_frame()
@@ -113,7 +133,8 @@ class Viewport(QWidget, Scene):
         """On the render thread."""
         t0 = time.perf_counter()
         self.plotter.render()
-        self.last_render_s = time.perf_counter() - t0
+        self._last_frame_end = time.perf_counter()
+        self.last_render_s = self._last_frame_end - t0
 
     def _frame_finished(self) -> None:
         """On the render thread, before it says so (`frame_done`): a change may hand over again."""
@@ -123,10 +144,8 @@ class Viewport(QWidget, Scene):
     def _on_frame_done(self) -> None:
         if self._closed:
             return
-        dur_ms = 1000.0 * self.last_render_s
-        self._render_timer.setInterval(int(max(self._min_interval_ms - dur_ms, 2.0 * dur_ms, 1.0)))
         if self._dirty and not self._render_timer.isActive():
-            self._render_timer.start()
+            self._schedule()
 
     def render_immediately(self) -> None:
         """For screenshots and tests: draw a frame now, on this thread, bypassing the throttle
@@ -138,9 +157,10 @@ class Viewport(QWidget, Scene):
             self._apply_pending()
             self._dirty = False
             self.render_count += 1
-            t0 = time.perf_counter()
+            t0 = self._last_hand_off = time.perf_counter()
             self.plotter.render()
-            self.last_render_s = time.perf_counter() - t0
+            self._last_frame_end = time.perf_counter()
+            self.last_render_s = self._last_frame_end - t0
 
     def grab_image(self):
         """The view as a QImage (a native OpenGL window does not show in QWidget.grab())."""
