@@ -5,8 +5,10 @@ decoder for comparison, and dense capsules.
 
 Real frames (standard nodes): what a C1 sends in the app, from the simulator: half a
 calibration over the board, half the chest sweeps (devices.sim.capture, default noise model:
-outliers, mixed pixels and dropouts included). Dense capsules: random ranges (their checksum
-covers every byte).
+outliers, mixed pixels and dropouts included), N_STREAMS streams of 2 x 10^5 samples (seeds
+seed .. seed+4) pooled per row: 10^6 samples, whose wrong count at 0.1 % corruption (about
+900) is known to a few per cent; each stream's own rate is printed too. Dense capsules: random
+ranges (their checksum covers every byte), one stream of 2 x 10^5.
 
 Wrong: a sample emitted whose angle or distance differs from the true one, i.e. what the
 clean stream decodes to at the node or capsule the sample's bytes start at (any difference:
@@ -34,6 +36,7 @@ HANG_WALL_S = 20.0
 NOISE_SIGMA_Q2 = (2.0 * 4, 0.002)  # the C1's range noise, 2 mm + 0.2 % of the range, in q2 (0.25 mm)
 MEMORY_SLACK_B = 1 << 20
 RATIOS = (0.001, 0.01, 0.1)
+N_STREAMS = 5  # independent real-frame streams (seeds seed .. seed+4) pooled in each node row
 KINDS = ("flipped", "inserted", "deleted")
 
 
@@ -202,37 +205,55 @@ def run(scale: float = 1.0, seed: int = 0) -> dict:
                      "memory_growth_B": growth, "emitted": emitted, "wrong": emitted, "wrong_pct": None})
     n_samples = int(200_000 * scale)
     bare_rows = []
-    streams = {P.NODE_SIZE: node_stream(n_samples, seed), P.CAPSULE_SIZE: capsule_stream(n_samples, seed)}
+    # The node rows pool N_STREAMS streams: one stream's wrong count at 0.1 % (about 180
+    # samples) moved by +-15 % between corruption draws, as much as the 0.1 % target's margin.
+    node_streams = [node_stream(n_samples, seed + k) for k in range(N_STREAMS)]
+    raw_caps = capsule_stream(n_samples, seed)
     for name, unit in (("nodes", P.NODE_SIZE), ("capsules", P.CAPSULE_SIZE)):
-        raw = streams[unit]
+        raws = node_streams if unit == P.NODE_SIZE else [raw_caps]
         cls = P.CapsuleDecoder if unit == P.CAPSULE_SIZE else P.NodeDecoder
-        ref = _reference(cls, raw, unit)
-        samples = len(ref) * (P.CAPSULE_SAMPLES if unit == P.CAPSULE_SIZE else 1)
+        refs = [_reference(cls, raw, unit) for raw in raws]
+        samples = sum(len(ref) for ref in refs) * (P.CAPSULE_SAMPLES if unit == P.CAPSULE_SIZE else 1)
         for ratio in RATIOS:
             for kind in KINDS:
-                data, new, _ = corrupt(raw, ratio, kind, rng, unit)
-                judge, c = _judge(cls, new, ref, unit)
-                on_out = judge
-                if unit == P.NODE_SIZE:  # the driver's path, and the bare decoder inside it
-                    judge_bare, c_bare = _judge(cls, new, ref, unit)
-                    dec = _Tapped()
+                pooled = {"exc": 0, "cpu": 0.0, "wall": 0.0, "growth": 0, "emitted": 0, "c": np.zeros(5, int),
+                          "bare": 0, "c_bare": np.zeros(5, int), "dropped": 0, "draws": []}
+                for raw, ref in zip(raws, refs):
+                    data, new, _ = corrupt(raw, ratio, kind, rng, unit)
+                    judge, c = _judge(cls, new, ref, unit)
+                    on_out = judge
+                    if unit == P.NODE_SIZE:  # the driver's path, and the bare decoder inside it
+                        judge_bare, c_bare = _judge(cls, new, ref, unit)
+                        dec = _Tapped()
 
-                    def on_out(out, judge=judge, judge_bare=judge_bare, dec=dec):
-                        judge(out)
-                        judge_bare(dec.last_bare)
-                else:
-                    dec = cls()
-                exc, longest, growth, emitted = _feed_all(dec, data, rng, on_out)
-                common = {"input": f"{kind} {100 * ratio:g} %", "ratio": ratio, "exceptions": exc,
-                          **_timing(longest), "memory_growth_B": growth}
-                rows.append({"decoder": name, **common, **_counts(c, emitted, samples)})
+                        def on_out(out, judge=judge, judge_bare=judge_bare, dec=dec):
+                            judge(out)
+                            judge_bare(dec.last_bare)
+                    else:
+                        dec = cls()
+                    exc, (cpu, wall), growth, emitted = _feed_all(dec, data, rng, on_out)
+                    pooled["exc"] += exc
+                    pooled["cpu"], pooled["wall"] = max(pooled["cpu"], cpu), max(pooled["wall"], wall)
+                    pooled["growth"] = max(pooled["growth"], growth)
+                    pooled["emitted"] += emitted
+                    pooled["c"] += c
+                    pooled["draws"].append(100.0 * c[0] / max(emitted, 1))
+                    if unit == P.NODE_SIZE:
+                        pooled["bare"] += dec.bare
+                        pooled["c_bare"] += c_bare
+                        pooled["dropped"] += dec.check.counters.dropped
+                common = {"input": f"{kind} {100 * ratio:g} %", "ratio": ratio, "exceptions": pooled["exc"],
+                          **_timing((pooled["cpu"], pooled["wall"])), "memory_growth_B": pooled["growth"]}
+                rows.append({"decoder": name, **common, **_counts(pooled["c"].tolist(), pooled["emitted"], samples),
+                             "draws_pct": pooled["draws"]})
                 if unit == P.NODE_SIZE:
-                    rows[-1]["implausible"] = dec.check.counters.dropped
-                    bare_rows.append({"decoder": "bare nodes", **common, **_counts(c_bare, dec.bare, samples)})
+                    rows[-1]["implausible"] = pooled["dropped"]
+                    bare_rows.append({"decoder": "bare nodes", **common,
+                                      **_counts(pooled["c_bare"].tolist(), pooled["bare"], samples)})
     rows += bare_rows
     from echogui.devices.sim.sensor import C1Model
 
-    rows.append(_clean_drops(streams[P.NODE_SIZE], rng, "clean"))
+    rows.append(_clean_drops(node_streams[0], rng, "clean"))
     good_only = node_stream(n_samples, seed, C1Model(outlier_p=0.0, mixed_pixel_p=0.0))
     rows.append(_clean_drops(good_only, rng, "clean, no outliers/mixed"))
     worst_low = max(r["wrong_pct"] for r in rows if r["ratio"] == 0.001 and r["decoder"] != "bare nodes")
@@ -286,6 +307,10 @@ def report(res: dict) -> list[str]:
                      f"{r.get('implausible', '-')!s:>7s} {r['exceptions']:4d} {r['hangs']:4d} "
                      f"{r['longest_feed_ms']:11.2f} {r.get('longest_feed_wall_ms', 0):8.0f} "
                      f"{r['memory_growth_B'] / 1024:8.1f}")
+    for r in res["rows"]:
+        if r["decoder"] == "nodes" and r.get("ratio") == 0.001 and r.get("draws_pct"):
+            lines.append(f"  nodes {r['input']}: wrong % of each of the {len(r['draws_pct'])} streams pooled: "
+                         + ", ".join(f"{d:.3f}" for d in r["draws_pct"]))
     for r in res["rows"]:
         if r["input"].startswith("clean"):
             lines.append(f"  {r['input']}: the plausibility check dropped {r['implausible']} of "

@@ -46,7 +46,7 @@ def test_spikes_are_dropped_wherever_they_stand_out():
         r = _wall(r0=r0, slope_m=slope)
         hit = np.arange(50, N - 50, 97)
         r[hit] += np.where(np.arange(hit.size) % 2, 0.2, -0.1)  # high-byte hits: >= 64 mm
-        r[hit + 3] *= 1.025  # a low-byte hit well above the threshold (12 mm + 1.2 %)
+        r[hit + 3] *= 1.025  # a low-byte hit well above the threshold (10 mm + 1.0 %)
         r[hit + 3] += 0.02
         out, c = _run(_stream(r))
         kept = set((out.offset // P.NODE_SIZE).tolist())

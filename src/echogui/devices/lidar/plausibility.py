@@ -5,9 +5,10 @@ bytes, or in the angle bits that keep the decoder's step check, gives a well-for
 wrong value. A sample's neighbours in the same revolution can tell: the head turns at a steady
 rate (about 0.72 deg a sample) and a surface is continuous at that spacing. `SampleCheck` drops
 
-- a range spike, with the threshold T = `spike_m` + `spike_rel` * range (12 mm + 1.2 % of the
-  range: 6 sigma of the C1's range noise, sigma about 2 mm + 0.2 % of the range, so noise alone
-  almost never crosses it). A return is a spike when it is more than T from both its nearest
+- a range spike, with the threshold T = `spike_m` + `spike_rel` * range (10 mm + 1.0 % of the
+  range: 5 sigma of the C1's range noise, sigma about 2 mm + 0.2 % of the range; a return's
+  distance from its neighbours' mean has 1.2 sigma, so noise alone crosses it in about 3 of
+  10^4 clean returns, 6 sigma let through a third more of the hits). A return is a spike when it is more than T from both its nearest
   returns on either side while those two agree within T (a lone spike); or, on a slope, when
   the lines through the two returns on each side and the chord between its neighbours all
   agree where it is (no edge or corner there) and it is more than T off all three; or when it
@@ -68,8 +69,8 @@ def _centred(d: np.ndarray) -> np.ndarray:
 class SampleCheck:
     """Streaming plausibility check of decoded standard nodes (see the module docstring)."""
 
-    spike_m: float = 0.012
-    spike_rel: float = 0.012
+    spike_m: float = 0.010
+    spike_rel: float = 0.010
     angle_tol_deg: float = 0.15
     start_window_deg: float = 5.0
     max_span_deg: float = 3.0
