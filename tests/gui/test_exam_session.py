@@ -48,6 +48,9 @@ def test_exam_on_the_simulated_world_writes_a_session_the_app_opens(window, qtbo
     assert "echogui exam: first look: sweep 1/1" in stages and manifest["files"]["first_look"]["found"] is True
     assert any(s.startswith("echogui exam: Sweeps over the chest") and "first look found" in s for s in stages), stages
     assert {"first_look", "first_look_capture"} <= set(manifest["files"])
+    from echogui.report.content import collect
+
+    assert collect(out).sweeps_over.startswith("the chest the first look found, ")  # and the report says so
     assert "Qt" not in r.stderr and "Traceback" not in r.stderr
     from echogui.core.registration.params import OursParams
 

@@ -138,7 +138,10 @@ def test_bedside_flow_to_the_precontact_pose(window, qtbot, tmp_path):
     assert len(c.raw_cloud.points) > 5000
     assert v.live_point_count > 5000
     assert "Sweeps complete" in sw.progress_label.text()
-    assert json.loads((c.session.path / "session.json").read_text())["files"]["sweeps"]["complete"] is True
+    manifest = json.loads((c.session.path / "session.json").read_text())
+    assert manifest["files"]["sweeps"]["complete"] is True
+    # what they were planned over, for the report: no first look, no previous examination
+    assert [e["basis"] for e in manifest["events"] if e["message"] == "sweeps planned"] == ["chest envelope"]
 
     # Marker: a simulated click on the raw cloud picks one of its points
     assert wz.next() and wz.current_step == "marker"

@@ -88,6 +88,31 @@ def test_the_report_holds_every_item(tmp_path, simulated, capsys):
     assert near_colour(cover_map, "#a5d8ff", 12).sum() > 5000  # scanned cells
 
 
+def test_the_report_says_what_the_sweeps_were_planned_over(tmp_path, simulated, capsys):
+    from echogui.core.planning import DEFAULT_LAYOUT, chest_region
+    from echogui.workflow.sweeps import SWEEPS_PLANNED, FoundChest, plan_record
+
+    s = offline_session(tmp_path, simulated)
+    assert collect(s.path).sweeps_over == "not recorded"  # a session from before the event
+    look = {"found": True, "reason": "", "robot_s": 4.13, "points": 900}
+    s.save_first_look(simulated[2], look)
+    info = {"length_m": 0.262, "clavicle_P_m": 0.121, "xiphoid_P_m": -0.028, "top_raised_m": 0.0}
+    s.log_event(SWEEPS_PLANNED, **plan_record(FoundChest(chest_region(DEFAULT_LAYOUT), info)))
+    _, (t2, _) = report(tmp_path, s, capsys, "--no-snapshot")
+    assert ("sweeps over the chest the first look found, 262 mm long (clavicles at 12 cm, xiphoid at -3 cm "
+            "along the bed); the look: one pass, 4.1 s of robot time") in t2
+    # a previous examination is never named (its folder may carry the patient's name)
+    prev = dict(info, session="Doe-John-2026-12-01", atlas="male_average")
+    s.log_event(SWEEPS_PLANNED, **plan_record(FoundChest(chest_region(DEFAULT_LAYOUT), prev)))
+    assert collect(s.path).sweeps_over == "the chest a previous examination of this patient found, 262 mm long"
+    assert "Doe" not in json.dumps(s.manifest["events"][-1])
+    # the first look found nothing: the envelope, and why
+    s.save_first_look(simulated[2], dict(look, found=False, reason="no trunk wider than 20 cm"))
+    s.log_event(SWEEPS_PLANNED, **plan_record(None))
+    assert collect(s.path).sweeps_over == ("the layout's chest envelope (the default); a first look: one pass, "
+                                           "4.1 s of robot time, found nothing plausible: no trunk wider than 20 cm")
+
+
 def test_a_manual_pose_is_labelled_and_its_uncertainty_is_not_available(tmp_path, simulated, capsys):
     s = offline_session(tmp_path, simulated, manual=True)
     (t1, p1), _ = report(tmp_path, s, capsys, "--no-snapshot")

@@ -23,6 +23,7 @@ from echogui.core.session import Session
 from echogui.workflow.manual import is_manual
 from echogui.workflow.move import precontact_pose
 from echogui.workflow.report import method_text, number, pose_rows, uncertainty_text
+from echogui.workflow.sweeps import SWEEPS_PLANNED
 
 COVERAGE_CELL_M = 0.01
 # a scan point counts as body when it is this far above the mattress top (bed and blanket below)
@@ -143,6 +144,7 @@ class ReportContent:
     precontact_T: np.ndarray | None = None
     timings: list[tuple[str, str]] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    sweeps_over: str = "not recorded"  # what the sweeps were planned over (`sweep_plan_text`)
 
 
 def _calibration_summary(cal: CalibrationResult, exam_start: dt.datetime | None,
@@ -199,6 +201,33 @@ def _timings(session: Session, pose: dict | None) -> list[tuple[str, str]]:
     return rows
 
 
+def sweep_plan_text(session: Session) -> str:
+    """What the sweeps were planned over, from the session's SWEEPS_PLANNED event (the last) and
+    its first look, if it had one: where the chest was looked for, and what that cost."""
+    planned = [e for e in session.manifest.get("events", []) if isinstance(e, dict)
+               and e.get("message") == SWEEPS_PLANNED]
+    p = planned[-1] if planned else {}
+    look = None
+    if session.has("first_look"):
+        r = session.load_first_look()
+        look = f"one pass, {number(r.get('robot_s'), 1)} s of robot time"
+        if not r.get("found"):
+            look += f", found nothing plausible: {r.get('reason') or 'no reason recorded'}"
+    length = (f", {1000 * p['length_m']:.0f} mm long" if isinstance(p.get("length_m"), (int, float)) else "")
+    basis = p.get("basis")
+    if basis == "first look":
+        marks = ""
+        if all(isinstance(p.get(k), (int, float)) for k in ("clavicle_P_m", "xiphoid_P_m")):
+            marks = (f" (clavicles at {100 * p['clavicle_P_m']:.0f} cm, xiphoid at {100 * p['xiphoid_P_m']:.0f} cm "
+                     "along the bed)")
+        return f"the chest the first look found{length}{marks}" + (f"; the look: {look}" if look else "")
+    if basis == "previous examination":
+        return f"the chest a previous examination of this patient found{length}"
+    if basis == "chest envelope":
+        return "the layout's chest envelope (the default)" + (f"; a first look: {look}" if look else "")
+    return f"not recorded; a first look: {look}" if look else "not recorded"
+
+
 def collect(session_dir: str | Path, layout: WorkcellLayout = DEFAULT_LAYOUT) -> ReportContent:
     """Everything the report shows, from the session folder. Raises InputError for a folder that
     is not a readable session (any file failing its check: the report states what is there,
@@ -249,4 +278,5 @@ def collect(session_dir: str | Path, layout: WorkcellLayout = DEFAULT_LAYOUT) ->
     if raw is None:
         content.notes.append("No scan in this session.")
     content.timings = _timings(s, pose)
+    content.sweeps_over = sweep_plan_text(s)
     return content

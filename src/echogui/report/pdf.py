@@ -4,7 +4,8 @@ cardiologist can read and file.
 Page 1: the examination (identifiers without the patient, date, source), the probe pose with
 its uncertainty and method ("manual" when the operator picked the target), the 3D snapshot.
 Page 2: the calibration (per-pose RMS bars and the residual histogram, the paper's Fig. 4;
-sigma, age), the coverage of the chest (a top-view map of the scanned cells), the timings.
+sigma, age), what the sweeps were planned over (the first look, a previous examination or the
+envelope) and the coverage of the chest (a top-view map of the scanned cells), the timings.
 """
 
 from __future__ import annotations
@@ -124,12 +125,13 @@ def page_calibration_coverage(c: ReportContent):
         fig.text(0.06, 0.515, "No scan in this session.", fontsize=9, va="top", color=RED)
     else:
         near = "no pose" if cov.near_target is None else f"{100 * cov.near_target:.0f} %"
-        _rows(fig, 0.06, 0.515, [
+        _rows(fig, 0.06, 0.515, _wrap_rows([
+            ("sweeps over", c.sweeps_over),
             ("left chest", f"{100 * cov.left:.0f} % of 1 cm cells hold scan points"),
             ("whole chest", f"{100 * cov.whole:.0f} %"),
             (f"within {NEAR_TARGET_M * 100:.0f} cm of p_S", near),
-        ], key_w=0.2)
-        ax = fig.add_axes([0.1, 0.2, 0.5, 0.24])
+        ], width=100), key_w=0.2)
+        ax = fig.add_axes([0.1, 0.17, 0.5, 0.24])
         _draw_coverage(ax, cov)
     fig.text(0.66, 0.46, "Timings", fontsize=11, weight="bold", va="top")
     if c.timings:

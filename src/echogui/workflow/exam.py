@@ -148,8 +148,8 @@ def _sweep(exam: Examination, devices: DeviceSet, options: ExamOptions, progress
     if not plan.all_approved:
         refusals = [f"sweep {i + 1}: {'; '.join(r)}" for i, (ok, r) in enumerate(plan.verdicts) if not ok]
         raise ExamFailed("sweeps", "the safety gate refuses the plan: " + " | ".join(refusals))
-    run = run_sweeps(devices, exam.session, plan.paths, T_C_L, params=options.acquisition, progress=progress,
-                     stop=stop)
+    run = run_sweeps(devices, exam.session, plan.paths, T_C_L, params=options.acquisition, chest=plan.chest,
+                     progress=progress, stop=stop)
     exam.set_sweeps(run.sweeps, run.complete)
     exam.set_raw_cloud(run.cloud)
     raise_if_stopped(stop)

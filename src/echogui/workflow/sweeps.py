@@ -107,6 +107,22 @@ class FoundChest:
         return (f"chest {1000 * self.info['length_m']:.0f} mm long from the examination {self.info['session']} "
                 f"({source}{raised})")
 
+    @property
+    def basis(self) -> str:
+        return "previous examination" if "session" in self.info else "first look"
+
+
+SWEEPS_PLANNED = "sweeps planned"  # the session event saying what the sweeps were planned over
+
+
+def plan_record(chest: FoundChest | None) -> dict:
+    """What the session's SWEEPS_PLANNED event keeps of the sweeps' basis: patient-free (a
+    previous examination is not named: its folder name may be the patient's)."""
+    if chest is None:
+        return {"basis": "chest envelope"}
+    keep = ("length_m", "clavicle_P_m", "xiphoid_P_m", "top_raised_m")
+    return {"basis": chest.basis, **{k: float(chest.info[k]) for k in keep if chest.info.get(k) is not None}}
+
 
 def chest_from_session(path, layout: planning.WorkcellLayout) -> FoundChest:
     """The chest found by a previous examination of the same patient (a session folder with a
@@ -192,12 +208,15 @@ def live_points(block: SampleBlock, robot: Robot, T_C_L: np.ndarray) -> np.ndarr
 def run_sweeps(devices: DeviceSet, session: Session, paths: list[planning.SweepPath], T_C_L: np.ndarray, *,
                params: AcquisitionParams = AcquisitionParams(), on_points: Callable[[np.ndarray], None] | None = None,
                live_hz: float = 10.0, retreat: bool = False, surface_points: np.ndarray | None = None,
-               progress: Progress = no_progress, stop: StopToken | None = None) -> SweepRun:
+               chest: FoundChest | None = None, progress: Progress = no_progress,
+               stop: StopToken | None = None) -> SweepRun:
     """Retreat from near the body first if the operator confirmed it (`retreat`, with the
     scanned surface to check it against), then the sweeps, then the reconstruction from the
     saved capture. `on_points(points_B)` gets the live points at most `live_hz` times a second.
-    A sweep stopped early (STOP, a fault) keeps and reconstructs what was captured."""
+    A sweep stopped early (STOP, a fault) keeps and reconstructs what was captured. `chest`:
+    what the paths were planned over (the plan's), said in the session (SWEEPS_PLANNED)."""
     clear_of_the_body(devices, surface_points, params=params, allow_retreat=retreat, progress=progress, stop=stop)
+    session.log_event(SWEEPS_PLANNED, **plan_record(chest))
     pending: list[SampleBlock] = []
     last = [0.0]
 
