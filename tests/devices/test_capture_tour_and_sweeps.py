@@ -176,6 +176,33 @@ def test_sweeps_record_only_while_sweeping_and_are_saved_as_they_go(robot, lidar
     assert len(cloud) > 10000
 
 
+def test_sweeps_run_the_transfers_planned_ahead_when_the_robot_is_where_they_start(robot, lidar, envelope, session,
+                                                                                  fast, monkeypatch):
+    """Starts planned ahead (a preview's) are run as planned, with no route search in the
+    capture; a start that does not begin where the robot is gets planned from there."""
+    paths = short_sweeps()
+    st = robot.state()
+    t1, first1, last1 = plan_sweep_start(envelope, st, paths[0], fast)
+    q1 = np.asarray(t1[-1].q_to) if t1 else np.asarray(st.q)
+    after1 = type("State", (), {"T_B_C": last1, "q": kin.ik_closest(last1, q1, T_FT)})()
+    ahead = [(t1, first1, last1), plan_sweep_start(envelope, after1, paths[1], fast)]
+    calls = []
+    real = capture.plan_sweep_start
+
+    def counted(*a, **k):
+        calls.append(1)
+        return real(*a, **k)
+
+    monkeypatch.setattr(capture, "plan_sweep_start", counted)
+    arrays, complete = capture.sweep_capture(robot, lidar, envelope, paths, session, params=fast, starts=ahead)
+    assert complete and set(np.unique(arrays["sweep_index"])) == {0, 1}
+    assert calls == []  # both transfers were the ones planned ahead
+    # from where the robot now stands (the second sweep's end) the first planned start is stale
+    arrays, complete = capture.sweep_capture(robot, lidar, envelope, paths[:1], session, params=fast,
+                                             starts=ahead[:1])
+    assert complete and calls == [1]
+
+
 def _inject_after(world, n_samples: int, line: str, marks: dict):
     """An on_samples callback that sends `line` to the world once n_samples were recorded."""
     count = [0]

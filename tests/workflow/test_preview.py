@@ -97,6 +97,34 @@ def test_the_sweeps_preview_shows_the_transfers_the_capture_runs():
     assert np.allclose(kin.fk(pv.paths[first].q_path[0], kin.tcp_transform()), T_first, atol=1e-6)
 
 
+def test_the_run_reuses_the_previewed_transfers_only_while_nothing_changed():
+    """The sweeps' transfers the preview planned are what the run gets (no second route
+    search), for the same paths and parameters while the gate's obstacles are the same; a new
+    obstacle set, other paths or other parameters: planned again."""
+    from dataclasses import replace
+
+    from echogui.core.planning import NOMINAL_T_C_L
+    from echogui.devices.acquisition import AcquisitionParams
+    from echogui.workflow.sweeps import plan_sweeps, reused_starts
+
+    d = _Devices()
+    d.envelope = workcell_envelope(DEFAULT_LAYOUT)  # its own gate: its obstacles change below
+    params = AcquisitionParams()
+    planned = plan_sweeps(d, NOMINAL_T_C_L, clearance_m=0.15, speed_m_s=0.05)
+    pv = preview_sweeps(d, planned, params)
+    starts = reused_starts(pv, d, planned.paths, params)
+    assert starts is not None and len(starts) == 2
+    # they are the motions drawn: the transfer to each sweep, then the sweep
+    (t1, first1, _), (t2, first2, _) = starts
+    assert [m.T_to.tobytes() for m in t1] == [m.T_to.tobytes() for m in pv.motions[:len(t1)]]
+    assert np.allclose(pv.motions[len(t1)].T_from, first1) and t2 and np.allclose(t2[-1].T_to, first2)
+    assert reused_starts(pv, d, planned.paths[::-1], params) is None
+    assert reused_starts(pv, d, planned.paths, replace(params, move_speed_m_s=0.1)) is None
+    assert reused_starts(None, d, planned.paths, params) is None
+    d.envelope.update_obstacles(np.array([[0.3, 0.2, 0.1]]))
+    assert reused_starts(pv, d, planned.paths, params) is None
+
+
 def test_a_refused_transfer_is_drawn_red_with_the_gates_reason():
     """A robot that cannot leave where it stands (the probe down near the chest, where the gate
     refuses every transfer): the transfer in red, its reason, and the sweeps still drawn."""

@@ -337,13 +337,25 @@ def plan_sweep_start(envelope: SafetyEnvelope, st, path: SweepPath, params: Acqu
     return ms, T_first, T_last
 
 
+def _starts_here(start, st) -> bool:
+    """Whether a sweep start planned ahead begins where the robot is: its transfer's first
+    motion, or with no transfer the sweep's own first end."""
+    transfer, T_first, _ = start
+    if transfer:
+        return starts_at(transfer[0], st)
+    return bool(np.linalg.norm(np.asarray(st.T_B_C)[:3, 3] - np.asarray(T_first)[:3, 3]) <= 1e-4)
+
+
 def sweep_capture(robot: Robot, lidar: Lidar, envelope: SafetyEnvelope, paths: list[SweepPath], session=None,
                   progress: ProgressFn | None = None, stop: threading.Event | None = None,
                   on_samples: Callable[[object, int], None] | None = None,
-                  params: AcquisitionParams = AcquisitionParams()) -> tuple[SweepCapture, bool]:
+                  params: AcquisitionParams = AcquisitionParams(),
+                  starts: list | None = None) -> tuple[SweepCapture, bool]:
     """Run the linear sweeps, recording LiDAR samples only while a sweep moves. Each runs
     along its planned line, from the end the robot reaches sooner
     (`params.sweep_from_either_end`): the second sweep starts where the first ended.
+    `starts`: per sweep, `plan_sweep_start`'s result planned ahead (a preview's), used when
+    the robot is where it starts (else, or None, planned here from where the robot is).
 
     Returns (capture arrays, complete=True). On STOP, a robot fault, a lost robot or LiDAR,
     the robot is stopped, the capture so far is saved marked incomplete and an
@@ -369,7 +381,11 @@ def sweep_capture(robot: Robot, lidar: Lidar, envelope: SafetyEnvelope, paths: l
             where[0] = f"moving to the start of sweep {i + 1}/{n}"
             notify(progress, where[0], i / n)
             st = robot.state()
-            transfer, T_first, T_last = plan_sweep_start(envelope, st, path, params)
+            ahead = starts[i] if starts is not None and i < len(starts) else None
+            if ahead is not None and _starts_here(ahead, st):
+                transfer, T_first, T_last = ahead
+            else:
+                transfer, T_first, T_last = plan_sweep_start(envelope, st, path, params)
             run_motions(robot, transfer, stop, params, on_tick=lambda: _drain(lidar))
             _settle(lidar, stop, params.sweep_settle_s, 0.005)
             _drain(lidar)  # what the LiDAR saw before the sweep is not part of it

@@ -198,10 +198,14 @@ class SafetyEnvelope:
         self._T_ft = kin.tcp_transform(c.tcp_offset_m)
         self._height = None  # (grid, x0, y0, cell)
         self._obstacle_count = 0
+        # counts update_obstacles calls: an approval planned ahead (a preview the run reuses)
+        # holds only while the obstacles it was checked against are the same
+        self.obstacles_version = 0
 
     # -- obstacles
     def update_obstacles(self, points) -> None:
         """Obstacle points in {B} (e.g. the reconstructed body); replaces earlier ones."""
+        self.obstacles_version += 1
         c = self.config
         try:
             P = np.array(points, dtype=float).reshape(-1, 3)

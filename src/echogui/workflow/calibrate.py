@@ -179,6 +179,7 @@ def preview_calibration(devices: DeviceSet, *, stored: CalibrationResult | None 
     if tour.plan is not None and not retreat.motions:  # after a retreat the run plans from where it ends
         reuse = {**tour.plan, "what": "check" if stored is not None else n_poses,
                  "cal_plan": None if stored is not None else plan, "params": params,
+                 "obstacles_version": devices.envelope.obstacles_version,
                  "T_C_L": None if stored is None else np.asarray(stored.T_C_L, float)}
     return MotionPreview(retreat.paths + tour.paths, tour.approved, tour.reasons, retreat.motions + tour.motions,
                          poses=tour.poses, plan=reuse)
@@ -194,9 +195,12 @@ def _same(a, b) -> bool:
 def _reused(preview: MotionPreview | None, devices: DeviceSet, what, params: AcquisitionParams,
             T_C_L: np.ndarray | None = None) -> dict | None:
     """The previewed tour's plan when the run would plan the same: the same kind of tour with the
-    same parameters (and stored calibration), the robot still where the preview started."""
+    same parameters (and stored calibration), the gate's obstacles unchanged since, the robot
+    still where the preview started."""
     r = None if preview is None else preview.plan
-    if r is None or r["what"] != what or not _same(r["params"], params):
+    if r is None or r.get("what") != what or not _same(r["params"], params):
+        return None
+    if r.get("obstacles_version") != devices.envelope.obstacles_version:
         return None
     if T_C_L is not None and (r["T_C_L"] is None or not np.allclose(r["T_C_L"], T_C_L)):
         return None

@@ -38,7 +38,7 @@ class MotionPreview:
     reasons: list[str] = field(default_factory=list)  # the gate's, when it refused
     motions: list[ApprovedMotion] = field(default_factory=list)
     poses: int = 0  # a tour's: how many poses it visits
-    plan: dict | None = None  # what the run may reuse instead of planning again (workflow.calibrate)
+    plan: dict | None = None  # what the run may reuse instead of planning again (workflow.calibrate, .sweeps)
 
     def summary(self, what: str) -> str:
         """One line for the operator: what the plan does, how long, the gate's verdict."""
@@ -156,9 +156,11 @@ def preview_sweeps(devices: DeviceSet, planned, params: AcquisitionParams = Acqu
     along its straight line. After a refusal the arm's start for the next sweep is unknown:
     that sweep is drawn alone."""
     paths, reasons, motions = [], [], []
+    starts: list = []  # per sweep, plan_sweep_start's result, for the run (None: not planned)
     st = devices.robot.state()
     at: tuple[np.ndarray, np.ndarray] | None = (np.asarray(st.T_B_C, float), np.asarray(st.q, float))
     for i, (p, (ok, why), m) in enumerate(zip(planned.paths, planned.verdicts, planned.approved)):
+        starts.append(None)
         label = f"sweep {i + 1}"
         if not ok or m is None:
             reasons += [f"{label}: {r}" for r in why]
@@ -186,8 +188,12 @@ def preview_sweeps(devices: DeviceSet, planned, params: AcquisitionParams = Acqu
             continue
         paths += approved_paths(list(transfer), f"to {label}") + approved_paths([sweep], label)
         motions += [*transfer, sweep]
+        starts[-1] = (transfer, T_first, T_last)
         at = (np.asarray(sweep.T_to, float), np.asarray(sweep.q_to, float))
-    return MotionPreview(paths, bool(planned.all_approved) and not reasons, reasons, motions)
+    approved = bool(planned.all_approved) and not reasons
+    reuse = ({"sweep_starts": starts, "paths": list(planned.paths), "params": params,
+              "obstacles_version": devices.envelope.obstacles_version} if approved else None)
+    return MotionPreview(paths, approved, reasons, motions, plan=reuse)
 
 
 @dataclass(frozen=True)

@@ -185,6 +185,23 @@ def gate_paths(devices: DeviceSet, paths: list[planning.SweepPath], params: Acqu
 _LIVE = ReconstructionParams(max_gap_fraction=1.0)  # for display: drop the samples in gaps, never refuse
 
 
+def reused_starts(preview, devices: DeviceSet, paths: list[planning.SweepPath], params: AcquisitionParams):
+    """The previewed sweeps' transfers (`preview_sweeps`) when the run would plan the same: the
+    same paths and parameters, the gate's obstacles unchanged since (the capture still checks,
+    per sweep, that the robot is where each transfer starts). None otherwise."""
+    r = None if preview is None else getattr(preview, "plan", None)
+    if not r or "sweep_starts" not in r or r["obstacles_version"] != devices.envelope.obstacles_version:
+        return None
+    same_paths = len(r["paths"]) == len(paths) and all(
+        a is b or (np.allclose(a.T_start, b.T_start) and np.allclose(a.T_end, b.T_end) and a.speed_m_s == b.speed_m_s)
+        for a, b in zip(r["paths"], paths))
+    try:
+        same_params = r["params"] is params or bool(r["params"] == params)
+    except (ValueError, TypeError):  # fields that do not compare as one truth value
+        same_params = False
+    return r["sweep_starts"] if same_paths and same_params else None
+
+
 def live_points(block: SampleBlock, robot: Robot, T_C_L: np.ndarray) -> np.ndarray:
     """A LiDAR block mapped into {B} for display, by core.reconstruction with the robot's poses
     around it (the reconstruction proper is made from the saved capture afterwards). Before
@@ -208,13 +225,15 @@ def live_points(block: SampleBlock, robot: Robot, T_C_L: np.ndarray) -> np.ndarr
 def run_sweeps(devices: DeviceSet, session: Session, paths: list[planning.SweepPath], T_C_L: np.ndarray, *,
                params: AcquisitionParams = AcquisitionParams(), on_points: Callable[[np.ndarray], None] | None = None,
                live_hz: float = 10.0, retreat: bool = False, surface_points: np.ndarray | None = None,
-               chest: FoundChest | None = None, progress: Progress = no_progress,
+               chest: FoundChest | None = None, preview=None, progress: Progress = no_progress,
                stop: StopToken | None = None) -> SweepRun:
     """Retreat from near the body first if the operator confirmed it (`retreat`, with the
     scanned surface to check it against), then the sweeps, then the reconstruction from the
     saved capture. `on_points(points_B)` gets the live points at most `live_hz` times a second.
     A sweep stopped early (STOP, a fault) keeps and reconstructs what was captured. `chest`:
-    what the paths were planned over (the plan's), said in the session (SWEEPS_PLANNED)."""
+    what the paths were planned over (the plan's), said in the session (SWEEPS_PLANNED).
+    `preview`: the `workflow.preview.preview_sweeps` of these paths; its transfers are run
+    instead of planned again when nothing changed (`reused_starts`)."""
     clear_of_the_body(devices, surface_points, params=params, allow_retreat=retreat, progress=progress, stop=stop)
     session.log_event(SWEEPS_PLANNED, **plan_record(chest))
     pending: list[SampleBlock] = []
@@ -238,7 +257,8 @@ def run_sweeps(devices: DeviceSet, session: Session, paths: list[planning.SweepP
     message = ""
     try:
         _arrays, complete = sweep_capture(devices.robot, devices.lidar, devices.envelope, paths, session, progress,
-                                          stop, on_samples, params=params)
+                                          stop, on_samples, params=params,
+                                          starts=reused_starts(preview, devices, paths, params))
     except AcquisitionError as exc:
         # Abort, STOP, LiDAR unplugged, protective stop: keep what was captured, if anything.
         if not exc.partial:

@@ -313,7 +313,7 @@ class SweepsPage(Page):
         self._sweep_runner.start(Step(run_sweeps, c.devices, session, self.plan.paths,
                                       np.asarray(c.calibration.T_C_L), params=c.settings.acquisition_params(),
                                       retreat=retreat, surface_points=c.surface_points(), chest=self.plan.chest,
-                                      stop=c.new_stop_event(), live_data="on_points"))
+                                      preview=self.preview, stop=c.new_stop_event(), live_data="on_points"))
         self._refresh()
 
     @Slot()
