@@ -56,14 +56,14 @@ def make_session(parent, points: np.ndarray | None = None, with_pose: bool = Tru
     return s
 
 
-def simulated_session(parent) -> Session:
+def simulated_session(parent, seed: int | None = None) -> Session:
     """A session from the offline simulator's sweeps over the stand-in body (raw cloud made with
     the true extrinsics), for pages that need a realistic cloud."""
     from echogui.core.reconstruction import ReconstructionParams, reconstruct
     from echogui.devices.sim.capture import SimOptions, simulate_sweeps
 
     s = Session.create(parent, name="simulated")
-    sweeps, truth = simulate_sweeps(SimOptions())
+    sweeps, truth = simulate_sweeps(SimOptions() if seed is None else SimOptions(seed=seed))
     s.save_sweep_capture(sweeps, complete=True)
     s.save_raw_cloud(reconstruct(sweeps, np.asarray(truth["T_C_L"], float), ReconstructionParams()))
     return s

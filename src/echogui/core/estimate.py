@@ -96,8 +96,12 @@ def check_axes(head_axis: str, anterior_axis: str) -> None:
 
 def estimate(points: np.ndarray, params: EstimateParams = EstimateParams(),
              progress: Callable[[str, float], None] | None = None, templates: dict | None = None,
-             source=None) -> EstimateResult:
-    """Run the pipeline. ``templates`` overrides the shipped templates (name -> Template)."""
+             source=None, preprocessed=None) -> EstimateResult:
+    """Run the pipeline. ``templates`` overrides the shipped templates (name -> Template).
+    ``preprocessed``: `core.preprocessing.preprocess` of these points with ``params``' own
+    preprocessing parameters and axes, made ahead (the warm estimator's, while the operator
+    was on the way to Estimate): used instead of preprocessing again; its stage timings are
+    kept, ``preprocess_s`` is then this call's (none) and ``preprocess_ahead_s`` the work's."""
     t_start = time.perf_counter()
     c_start = time.process_time()
     report = progress or (lambda stage, fraction: None)
@@ -125,7 +129,11 @@ def estimate(points: np.ndarray, params: EstimateParams = EstimateParams(),
 
     report("preprocess", 0.05)
     t0 = time.perf_counter()
-    pre = preprocess(points, params.preprocess, params.head_axis, params.anterior_axis, source=source)
+    if preprocessed is None:
+        pre = preprocess(points, params.preprocess, params.head_axis, params.anterior_axis, source=source)
+    else:
+        pre = preprocessed
+        timings["preprocess_ahead_s"] = float(sum(s.elapsed_s for s in pre.stages))
     timings["preprocess_s"] = time.perf_counter() - t0
     timings.update({f"preprocess.{s.name}_s": s.elapsed_s for s in pre.stages})
     timings.update({f"preprocess.{s.name}_cpu_s": s.cpu_s for s in pre.stages})

@@ -37,6 +37,8 @@ class EstimatorService:
         self._frames: queue.Queue | None = None
         self._stderr: collections.deque = collections.deque(maxlen=30)
         self._lock = threading.Lock()  # one request at a time
+        self._write = threading.Lock()  # one frame at a time on the worker's stdin
+        self._prepare: threading.Thread | None = None  # the last prepare frame's writer
         self.ready_info: dict | None = None
         self.started_at: float | None = None
 
@@ -121,8 +123,11 @@ class EstimatorService:
             if not self.alive:
                 self._restart()
             pts = np.ascontiguousarray(points, dtype=float)
+            if self._prepare is not None:  # its scan goes first (its frame blocks only as this one would)
+                self._prepare.join()
             try:
-                wire.write_frame(self._proc.stdin, {"estimate": dict(choices)}, {"points": pts})
+                with self._write:
+                    wire.write_frame(self._proc.stdin, {"estimate": dict(choices)}, {"points": pts})
             except (BrokenPipeError, OSError):
                 self._restart()
                 raise self._died() from None
@@ -133,7 +138,8 @@ class EstimatorService:
                 if stop is not None and stop.is_set() and stop_sent is None:
                     stop_sent = time.monotonic()
                     try:
-                        wire.write_frame(self._proc.stdin, {"cancel": True})
+                        with self._write:
+                            wire.write_frame(self._proc.stdin, {"cancel": True})
                     except OSError:
                         pass
                 if stop_sent is not None and time.monotonic() - stop_sent > self.grace_s:
@@ -164,6 +170,27 @@ class EstimatorService:
                     result = wire.decode(header["result"], arrays)
                     result.timings["warm_compute_s"] = float(header.get("compute_s", float("nan")))
                     return result
+
+    def prepare(self, points: np.ndarray, choices: dict) -> bool:
+        """Send a scan ahead of its estimate: the worker preprocesses it now (the estimate of the
+        same points and choices then costs only the rest). Returns at once (the frame is
+        written by a thread of its own: a worker still loading reads it later); False when
+        there is no worker to send it to. Nothing is answered; a failure costs only the time."""
+        proc = self._proc
+        if proc is None or proc.poll() is not None:
+            return False
+        pts = np.ascontiguousarray(points, dtype=float)
+
+        def send():
+            try:
+                with self._write:
+                    wire.write_frame(proc.stdin, {"prepare": dict(choices)}, {"points": pts})
+            except (OSError, ValueError):  # the worker went away: the estimate will say so
+                pass
+
+        self._prepare = threading.Thread(target=send, name="estimator-prepare", daemon=True)
+        self._prepare.start()
+        return True
 
     def wait_ready(self, timeout_s: float = 60.0) -> bool:
         """Block until the warm-up is done (benchmarks, tests); False on timeout or death."""

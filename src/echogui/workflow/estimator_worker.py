@@ -6,7 +6,13 @@ from stdin on stdout (`workflow.estimator_wire` frames) until stdin closes. A re
 {"estimate": {the Estimate page's choices}} with the points in its npz; while it runs the
 worker sends {"progress": [stage, fraction]} frames and reads {"cancel": true} frames
 (then the estimate ends between stages with {"stopped": true}); it ends with {"result": tree}
-+ arrays, or {"error": one line, "traceback": ...}."""
++ arrays, or {"error": one line, "traceback": ...}.
+
+{"prepare": choices} with the points preprocesses a scan ahead of its estimate (sent when the
+scan is there, before the operator asks): no answer, and a failure only logged (the estimate
+then preprocesses and reports it). The last one is kept: an estimate of the same points with
+the same preprocessing parameters and axes starts from it (preprocessing is deterministic,
+so the pose is the same)."""
 
 from __future__ import annotations
 
@@ -52,6 +58,10 @@ def main() -> int:
                 if header.get("cancel"):
                     cancel.set()
                     continue
+                if "estimate" in header:
+                    # cleared here, in the order of the frames: a cancel that arrives while a
+                    # request queued behind a prepare waits is kept for it
+                    cancel.clear()
                 with cv:
                     requests.append((header, arrays))
                     cv.notify()
@@ -64,8 +74,11 @@ def main() -> int:
 
     threading.Thread(target=reader, name="estimator-requests", daemon=True).start()
     from echogui.core.estimate import estimate
+    from echogui.core.preprocessing import preprocess
     from echogui.workflow.control import Stopped, Throttled
     from echogui.workflow.estimate import estimate_params
+
+    ahead: dict = {}  # the last prepared scan: {"key": ..., "pre": PreprocessResult}
 
     while True:
         with cv:
@@ -74,8 +87,19 @@ def main() -> int:
             if not requests:
                 return 0
             header, arrays = requests.pop(0)
-        cancel.clear()
         t_req = time.perf_counter()
+        if "prepare" in header:
+            try:
+                params = estimate_params(**header["prepare"])
+                key = _scan_key(arrays["points"], params)
+                if ahead.get("key") != key:
+                    ahead.clear()
+                    ahead.update(key=key, pre=preprocess(arrays["points"], params.preprocess, params.head_axis,
+                                                         params.anterior_axis))
+            except Exception:  # noqa: BLE001 - the estimate will preprocess and report it
+                ahead.clear()
+                print("estimator: preparing a scan failed:\n" + traceback.format_exc(), file=sys.stderr)
+            continue
 
         def progress(stage, fraction):
             send({"progress": [stage, float(fraction)]})
@@ -89,7 +113,8 @@ def main() -> int:
 
         try:
             params = estimate_params(**header["estimate"])
-            result = estimate(arrays["points"], params, progress=report, templates=templates)
+            pre = ahead.get("pre") if ahead.get("key") == _scan_key(arrays["points"], params) else None
+            result = estimate(arrays["points"], params, progress=report, templates=templates, preprocessed=pre)
         except Stopped:
             send({"stopped": True})
         except Exception as exc:
@@ -99,6 +124,17 @@ def main() -> int:
         else:
             tree, out = wire.encode(result)
             send({"result": tree, "compute_s": time.perf_counter() - t_req}, out)
+
+
+def _scan_key(points, params) -> tuple:
+    """What a scan's preprocessing depends on: its points (exactly) and the parameters."""
+    import hashlib
+
+    import numpy as np
+
+    pts = np.ascontiguousarray(points, dtype=float)
+    return (hashlib.sha256(pts.tobytes()).hexdigest(), pts.shape, repr(params.preprocess), params.head_axis,
+            params.anterior_axis)
 
 
 def _warm() -> dict:

@@ -86,6 +86,7 @@ class EstimatePage(Page):
         self.layout_.addWidget(self.manual)
         self.layout_.addStretch(1)
         self._stage_rows: dict[str, tuple[QLabel, QProgressBar]] = {}
+        self.prepare_ahead = True  # a new scan is preprocessed by the warm estimator at once
         self._runner = self.runner("estimate",
                                    progress=self._on_progress, finished=self._on_finished, failed=self._on_failed,
                                    cancelled=self._on_cancelled, done=self._refresh)
@@ -93,6 +94,7 @@ class EstimatePage(Page):
         self.cancel_button.clicked.connect(self._runner.cancel)
         for sig in (controller.cloud_changed, controller.pose_changed):
             sig.connect(self._refresh)
+        controller.cloud_changed.connect(self.prepare)
         controller.pose_changed.connect(self._show_results)
         self._refresh()
 
@@ -115,6 +117,20 @@ class EstimatePage(Page):
         self._show_results()
         if self.viewport is not None and self.controller.raw_points is not None:
             self.viewport.focus_on(self.controller.raw_points)
+
+    @Slot()
+    def prepare(self) -> None:
+        """A new scan: the warm estimator preprocesses it now, while the operator is on the way
+        here, so that Run costs only the rest (the same pose: preprocessing is deterministic)."""
+        service = getattr(self.controller, "estimator", None)
+        pts = self.controller.raw_points
+        if service is None or pts is None or not self.prepare_ahead:
+            return
+        try:
+            choices = self.params_dict()
+        except Exception:  # noqa: BLE001 - choices the Run button will refuse with its message
+            return
+        service.prepare(pts, choices)
 
     @Slot()
     def start(self) -> None:
