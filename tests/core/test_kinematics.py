@@ -48,3 +48,34 @@ def test_the_dh_frames_end_at_the_flange_and_start_at_the_base():
         assert np.isclose(F[1][2, 3], DH_D[0])  # the shoulder sits d1 above the base
         for T in F:
             assert np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
+
+
+def test_the_closest_solution_is_the_nearest_valid_one_of_all():
+    """ik_closest (all solutions at once) against the definition, solution by solution: unwrap
+    each finite one next to the seed, keep those within the limits, the first of the nearest
+    by max joint distance; None when no solution is left (unreachable poses included)."""
+    rng = np.random.default_rng(3)
+    T_FT = kin.tcp_transform()
+    found = none = 0
+    for i in range(3000):
+        q = rng.uniform(-2 * np.pi, 2 * np.pi, 6)
+        T = kin.fk(q, T_FT)
+        if i % 5 == 0:
+            T = T.copy()
+            T[:3, 3] += rng.normal(0, 0.6, 3)  # often out of reach
+        seed = q + rng.normal(0, 0.7, 6)
+        best, best_d = None, np.inf
+        for s in kin.ik_solutions(T, T_FT):
+            if not np.all(np.isfinite(s)):
+                continue
+            s = kin.unwrap_to(s, seed)
+            if kin.within_joint_limits(s) and np.max(np.abs(s - seed)) < best_d:
+                best, best_d = s, float(np.max(np.abs(s - seed)))
+        got = kin.ik_closest(T, seed, T_FT)
+        if best is None:
+            assert got is None
+            none += 1
+        else:
+            np.testing.assert_array_equal(got, best)
+            found += 1
+    assert found > 1000 and none > 100

@@ -102,17 +102,18 @@ def ik_closest(T_B_C, q_near, T_flange_tcp: np.ndarray | None = None) -> np.ndar
     """The IK solution nearest `q_near` (max joint distance, after 2π unwrapping) that lies
     within the joint limits, or None when the pose is unreachable."""
     q_near = np.asarray(q_near, dtype=float)
-    best, best_d = None, np.inf
-    for s in ik_solutions(T_B_C, T_flange_tcp):
-        if not np.all(np.isfinite(s)):
-            continue
-        s = unwrap_to(s, q_near)
-        if not within_joint_limits(s):
-            continue
-        d = float(np.max(np.abs(s - q_near)))
-        if d < best_d:
-            best, best_d = s, d
-    return best
+    sols = ik_solutions(T_B_C, T_flange_tcp)
+    if not sols:
+        return None
+    # all solutions at once: the gate calls this for every sample of every path it checks
+    # (one approval of a transfer: ~150 calls), and a loop over them was most of the planning
+    Q = np.asarray(sols, dtype=float).reshape(-1, 6)
+    Q = Q[np.all(np.isfinite(Q), axis=1)]
+    Q = Q + 2 * np.pi * np.round((q_near - Q) / (2 * np.pi))
+    Q = Q[np.all((Q >= JOINT_LIMITS_RAD[:, 0] - 1e-9) & (Q <= JOINT_LIMITS_RAD[:, 1] + 1e-9), axis=1)]
+    if not len(Q):
+        return None
+    return Q[int(np.argmin(np.max(np.abs(Q - q_near), axis=1)))]  # the first of equals, as before
 
 
 def ik_nearest_home(T_B_C, T_flange_tcp: np.ndarray | None = None) -> np.ndarray | None:
