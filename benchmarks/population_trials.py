@@ -16,7 +16,9 @@ After the table comes the reliability report of the predicted error (benchmarks/
 Only the `tune` family is for looking at while developing; `validate` and the test families
 are kept unseen until the method is frozen (issue 10). `test` has been looked at (run once,
 2026-12-25 a.m.); `test2` (bodies and trial seeds of its own) was run once with the method
-below frozen. A new method needs a new held-out family (add it to FAMILY_SEEDS in
+below frozen. `test3` (seed 6060, trial seeds 76_006; made 2026-12-25 evening, never run: no
+figure of any method on it exists) is the next held-out family: run it once, with the method
+to report frozen, `--methods ours,paper`. A new method after that needs a new held-out family (add it to FAMILY_SEEDS in
 tools/phantoms/population.py, FAMILIES, TRIAL_SEEDS; `tools/make_population.py --family F`).
 A trial whose body cannot take its posture (no forearm rest on the abdomen clears the PMI in 30
 draws) is left out and listed (test2: 4 of 80, all of test2-00's abdomen trials).

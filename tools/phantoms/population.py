@@ -20,7 +20,7 @@ import numpy as np
 
 from .mpfb import Assets, Macro
 
-FAMILY_SEEDS = {"tune": 1010, "validate": 2020, "test": 3030, "test2": 5050}
+FAMILY_SEEDS = {"tune": 1010, "validate": 2020, "test": 3030, "test2": 5050, "test3": 6060}
 # Bodies the estimator's chest shape model is built from (tools/make_shape_model.py): drawn the
 # same way with their own seed, never simulated as patients, never in a benchmark family.
 MODEL_FAMILY_SEEDS = {"train": 4040}

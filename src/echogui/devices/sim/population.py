@@ -20,7 +20,7 @@ import numpy as np
 from echogui import paths
 from echogui.core.errors import InputError
 
-FAMILIES = ("tune", "validate", "test", "test2")
+FAMILIES = ("tune", "validate", "test", "test2", "test3")
 WEIGHT_QUANTUM = 1.0 / 255.0
 
 

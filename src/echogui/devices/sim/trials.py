@@ -40,7 +40,7 @@ from echogui.devices.sim.sweep_aim import SweepSpec
 
 POSTURE_FAMILIES = ("sides", "abducted", "abdomen", "mixed_neck")
 HELD_OUT_POSTURE_FAMILY = "mixed_neck"
-TRIAL_SEEDS = {"tune": 71_001, "validate": 72_002, "test": 73_003, "test2": 75_005, "seed": 79_009}
+TRIAL_SEEDS = {"tune": 71_001, "validate": 72_002, "test": 73_003, "test2": 75_005, "test3": 76_006, "seed": 79_009}
 MAX_ATTEMPTS = 30
 
 SHIFT_ACROSS_M = 0.08
