@@ -7,13 +7,13 @@ import re
 
 import numpy as np
 
-from echogui.core.calibration import calibrate
+from echogui.core.calibration import calibrate, load_calibration, save_calibration
 from echogui.devices.sim import capture as simcap
 from echogui.devices.sim import mount
 from echogui.workflow.calibrate import board_points_B, set_aside_points_B
 
 
-def test_the_report_names_the_poses_with_clutter_set_aside(window):
+def test_the_report_names_the_poses_with_clutter_set_aside(window, tmp_path):
     opts = simcap.SimOptions(phantom=None, seed=1004, board_lean_deg=10.0, pose_design="taught", revolutions=2.0,
                              T_C_L_true=mount.true_T_C_L((2.0, -1.5, 2.5), (0.004, -0.003, 0.005)))
     cap, truth = simcap.simulate_calibration(opts)
@@ -37,3 +37,31 @@ def test_the_report_names_the_poses_with_clutter_set_aside(window):
     assert window.viewport.has_layer("calibration_set_aside")
     page._show_set_aside(None)
     assert not window.viewport.has_layer("calibration_set_aside")
+    # saved and read back (a session reopened): the same selection, so the same two layers
+    path = tmp_path / "calibration.json"
+    save_calibration(path, result)
+    back = load_calibration(path)
+    np.testing.assert_array_equal(back.residual_sample, result.residual_sample)
+    np.testing.assert_array_equal(board_points_B(cap, back.T_C_L, max_points=10 ** 9, used=back.residual_sample), board)
+    assert len(set_aside_points_B(cap, back, max_points=10 ** 9)) == len(aside)
+    # a selection that does not index this capture (a calibration of another one): all lines, none set aside
+    other = {k: np.asarray(v)[: len(np.asarray(v)) // 2] for k, v in cap.items()}
+    assert set_aside_points_B(other, back) is None
+    assert len(board_points_B(other, back.T_C_L, max_points=10 ** 9, used=back.residual_sample)) > 0
+
+
+def test_a_saved_selection_that_does_not_fit_its_residuals_is_refused(tmp_path):
+    import json
+
+    import pytest
+
+    from echogui.core.errors import InputError
+
+    path = tmp_path / "calibration.json"
+    cap, _ = simcap.simulate_calibration(simcap.SimOptions(phantom=None, seed=5, revolutions=1.0))
+    save_calibration(path, calibrate(cap))
+    d = json.loads(path.read_text())
+    for bad in (d["residual_sample"][:-1], [-1] + d["residual_sample"][1:], ["x"] * len(d["residual_sample"])):
+        path.write_text(json.dumps(dict(d, residual_sample=bad)))
+        with pytest.raises(InputError, match="residual_sample"):
+            load_calibration(path)

@@ -226,20 +226,31 @@ def _thin(p_B: np.ndarray, max_points: int) -> np.ndarray:
 
 def board_points_B(capture: dict, T_C_L: np.ndarray, max_points: int = 6000, used=None) -> np.ndarray:
     """Each pose's in-sector returns mapped into {B}: the lines the LiDAR drew on the board;
-    with `used` (capture indices, `CalibrationResult.residual_sample`) only those the fit used."""
-    select = np.ones(len(np.asarray(capture["range_m"])), bool)
-    if used is not None and len(used):
+    with `used` (capture indices, `CalibrationResult.residual_sample`) only those the fit used
+    (all of them when `used` does not index this capture: a calibration of another one)."""
+    n = len(np.asarray(capture["range_m"]))
+    select = np.ones(n, bool)
+    used = _indices_in(used, n)
+    if used is not None:
         select[:] = False
-        select[np.asarray(used, int)] = True
+        select[used] = True
     return _thin(_sector_points_B(capture, T_C_L, select), max_points)
+
+
+def _indices_in(used, n: int) -> np.ndarray | None:
+    """`used` as indices of a capture of n returns; None when empty or not all inside it."""
+    used = np.asarray([] if used is None else used, int).ravel()
+    if used.size == 0 or used.min() < 0 or used.max() >= n:
+        return None
+    return used
 
 
 def set_aside_points_B(capture: dict, result: CalibrationResult, max_points: int = 6000) -> np.ndarray | None:
     """The in-sector returns of the poses used that the fit set aside as not the board (a
     table, the floor, the board's edges), mapped with the result; None when the result does
-    not say which returns it used (one read back from a file)."""
-    used = np.asarray(result.residual_sample, int)
-    if used.size == 0:
+    not say which returns it used (a file written before it was saved) or is not of this capture."""
+    used = _indices_in(result.residual_sample, len(np.asarray(capture["range_m"])))
+    if used is None:
         return None
     select = np.isin(np.asarray(capture["pose_index"], int), np.flatnonzero(np.asarray(result.pose_used, bool)))
     select[used] = False

@@ -58,7 +58,9 @@ class CalibrationResult:
     # Per pose (None: not judged against the plane): its sector returns split into board
     # (used), other surfaces, edge (mixed pixels) and scattered; see selection.PoseSelection.
     sample_selection: list = field(default_factory=list)
-    residual_sample: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))  # not saved
+    # the calibration capture's index of each residual's return: the returns the fit used (the
+    # rest of a used pose's sector was set aside), so a session reopened shows which
+    residual_sample: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
 
     def clutter_poses(self, min_share: float = 0.02) -> list[dict]:
         """Poses where other surfaces or the board's edges took at least `min_share` of the
@@ -98,6 +100,7 @@ class CalibrationResult:
             "params": self.params,
             "residuals_m": np.asarray(self.residuals_m).tolist(),
             "residual_pose": np.asarray(self.residual_pose).astype(int).tolist(),
+            "residual_sample": np.asarray(self.residual_sample).astype(int).tolist(),
             "sample_selection": list(self.sample_selection),
         }
 
@@ -143,6 +146,7 @@ class CalibrationResult:
             created_utc=str(d["created_utc"]),
             residuals_m=residuals,
             residual_pose=np.asarray(d.get("residual_pose", []), dtype=int),
+            residual_sample=np.asarray(d.get("residual_sample", []), dtype=int),
             pose_inliers=list(d.get("pose_inliers", [])),
             pose_used=list(d.get("pose_used", [v is not None for v in per_pose])),
             outlier_poses=[int(k) for k in d.get("outlier_poses", [])],
@@ -200,7 +204,7 @@ def _check_optional(d: dict, path) -> None:
     typed(d, "created_utc", "str", path)
     for key in ("residuals_m",):
         typed(d, key, "numbers", path)
-    for key in ("residual_pose", "pose_inliers", "outlier_poses"):
+    for key in ("residual_pose", "residual_sample", "pose_inliers", "outlier_poses"):
         typed(d, key, "ints", path)
     used = typed(d, "pose_used", "list", path, default=[])
     if not all(isinstance(v, bool) for v in used):
@@ -220,6 +224,9 @@ def _check_optional(d: dict, path) -> None:
             raise InputError("'covariance_rot_trans' must be a 6x6 array of numbers", path)
     if len(d.get("residual_pose", [])) != len(d.get("residuals_m", [])):
         raise InputError("'residual_pose' and 'residuals_m' differ in length", path)
+    sample = d.get("residual_sample", [])
+    if sample and (len(sample) != len(d.get("residuals_m", [])) or min(sample) < 0):
+        raise InputError("'residual_sample' must hold one capture index (>= 0) per residual", path)
 
 
 def _array(d: dict, key: str, shape: tuple, path) -> np.ndarray:
