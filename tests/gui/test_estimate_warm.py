@@ -43,6 +43,7 @@ def test_a_scan_is_preprocessed_as_it_arrives_and_run_starts_from_it(warm_window
     ahead = _run(w, qtbot)
     assert ahead["timings_s"]["preprocess_ahead_s"] > 0.05
     assert "Denoised surface:" in page.results.text() and w.viewport.has_layer("preprocessed")
+    assert "s (as the scan arrived)" in page.results.text() and "preprocess_ahead" not in page.results.text()
     # without it (the choice off), the same pose from the estimate's own preprocessing
     page.prepare_ahead = False
     other = simulated_session(tmp_path / "sessions2", seed=7)  # another scan

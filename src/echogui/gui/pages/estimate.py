@@ -231,7 +231,12 @@ class EstimatePage(Page):
             # the stages, not every sub-step and CPU counter (those are in the session's pose.json)
             main = {k.removesuffix("_s"): v for k, v in dict(timings).items()
                     if "." not in k and "_cpu" not in k}
-            lines.append("Timings: " + ", ".join(f"{k} {number(v, 2)} s" for k, v in main.items()))
+            ahead = main.pop("preprocess_ahead", None)
+            parts = [f"{k} {number(v, 2)} s" for k, v in main.items()]
+            if ahead is not None:  # done by the warm estimator as the scan arrived, before Run
+                parts = [f"preprocess {number(ahead, 2)} s (as the scan arrived)" if p_.startswith("preprocess ")
+                         else p_ for p_ in parts]
+            lines.append("Timings: " + ", ".join(parts))
         stages = r.preprocess.stages if r is not None else None
         if stages:
             lines.append("Preprocessing: " + " → ".join(f"{s.name} {s.count:,}" for s in stages))
