@@ -22,7 +22,7 @@ from echogui.devices.capture import calibrate_capture
 from echogui.workflow.connect import DeviceSet
 from echogui.workflow.control import Progress, StopToken, no_progress
 from echogui.workflow.move import clear_of_the_body
-from echogui.workflow.preview import MotionPreview, preview_retreat, preview_tour
+from echogui.workflow.preview import MotionPreview, preview_retreat, preview_tour, reusable, reuse_record
 
 
 @dataclass
@@ -177,30 +177,20 @@ def preview_calibration(devices: DeviceSet, *, stored: CalibrationResult | None 
     tour = preview_tour(devices, T, q, poses, params, label)
     reuse = None
     if tour.plan is not None and not retreat.motions:  # after a retreat the run plans from where it ends
-        reuse = {**tour.plan, "what": "check" if stored is not None else n_poses,
-                 "cal_plan": None if stored is not None else plan, "params": params,
-                 "obstacles_version": devices.envelope.obstacles_version,
-                 "T_C_L": None if stored is None else np.asarray(stored.T_C_L, float)}
+        reuse = reuse_record(devices, params, **tour.plan, what="check" if stored is not None else n_poses,
+                             cal_plan=None if stored is not None else plan,
+                             T_C_L=None if stored is None else np.asarray(stored.T_C_L, float))
     return MotionPreview(retreat.paths + tour.paths, tour.approved, tour.reasons, retreat.motions + tour.motions,
                          poses=tour.poses, plan=reuse)
-
-
-def _same(a, b) -> bool:
-    try:
-        return a is b or bool(a == b)
-    except (ValueError, TypeError):  # fields that do not compare as one truth value (arrays)
-        return False
 
 
 def _reused(preview: MotionPreview | None, devices: DeviceSet, what, params: AcquisitionParams,
             T_C_L: np.ndarray | None = None) -> dict | None:
     """The previewed tour's plan when the run would plan the same: the same kind of tour with the
-    same parameters (and stored calibration), the gate's obstacles unchanged since, the robot
-    still where the preview started."""
-    r = None if preview is None else preview.plan
-    if r is None or r.get("what") != what or not _same(r["params"], params):
-        return None
-    if r.get("obstacles_version") != devices.envelope.obstacles_version:
+    same parameters (and stored calibration), the gate's obstacles unchanged since
+    (`workflow.preview.reusable`), the robot still where the preview started."""
+    r = reusable(preview, devices, params)
+    if r is None or r.get("what") != what:
         return None
     if T_C_L is not None and (r["T_C_L"] is None or not np.allclose(r["T_C_L"], T_C_L)):
         return None

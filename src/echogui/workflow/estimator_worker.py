@@ -16,6 +16,7 @@ so the pose is the same)."""
 
 from __future__ import annotations
 
+import hashlib
 import os
 import sys
 import threading
@@ -128,9 +129,7 @@ def main() -> int:
 
 def _scan_key(points, params) -> tuple:
     """What a scan's preprocessing depends on: its points (exactly) and the parameters."""
-    import hashlib
-
-    import numpy as np
+    import numpy as np  # imported late, as the rest: the process is niced before it loads anything
 
     pts = np.ascontiguousarray(points, dtype=float)
     return (hashlib.sha256(pts.tobytes()).hexdigest(), pts.shape, repr(params.preprocess), params.head_axis,

@@ -75,6 +75,25 @@ def refused_path(T_from, T_to, q_from, label: str = "", n: int = 24,
     return PlannedPath(np.asarray(out), False, label)
 
 
+def reuse_record(devices: DeviceSet, params: AcquisitionParams, **plan) -> dict:
+    """A `MotionPreview.plan`: what its run may reuse instead of planning again, stamped with
+    the parameters and the gate's obstacles it was planned with (`reusable`)."""
+    return {**plan, "params": params, "obstacles_version": devices.envelope.obstacles_version}
+
+
+def reusable(preview: MotionPreview | None, devices: DeviceSet, params: AcquisitionParams) -> dict | None:
+    """The preview's plan when a run with `params` would plan against the same obstacles with
+    the same parameters; None otherwise (the caller checks what else its plan depends on)."""
+    r = None if preview is None else preview.plan
+    if r is None or r.get("obstacles_version") != devices.envelope.obstacles_version:
+        return None
+    try:
+        same = r["params"] is params or bool(r["params"] == params)
+    except (ValueError, TypeError):  # fields that do not compare as one truth value (arrays)
+        same = False
+    return r if same else None
+
+
 def preview_move(devices: DeviceSet, T_target: np.ndarray, *, surface_points: np.ndarray | None = None,
                  params: AcquisitionParams = AcquisitionParams(), progress: Progress = no_progress,
                  stop: StopToken | None = None) -> MotionPreview:
@@ -191,8 +210,7 @@ def preview_sweeps(devices: DeviceSet, planned, params: AcquisitionParams = Acqu
         starts[-1] = (transfer, T_first, T_last)
         at = (np.asarray(sweep.T_to, float), np.asarray(sweep.q_to, float))
     approved = bool(planned.all_approved) and not reasons
-    reuse = ({"sweep_starts": starts, "paths": list(planned.paths), "params": params,
-              "obstacles_version": devices.envelope.obstacles_version} if approved else None)
+    reuse = reuse_record(devices, params, sweep_starts=starts, paths=list(planned.paths)) if approved else None
     return MotionPreview(paths, approved, reasons, motions, plan=reuse)
 
 

@@ -22,6 +22,7 @@ from echogui.devices.safety import ApprovedMotion, SafetyViolation
 from echogui.workflow.connect import DeviceSet
 from echogui.workflow.control import Progress, StopToken, no_progress
 from echogui.workflow.move import clear_of_the_body
+from echogui.workflow.preview import reusable
 
 log = logging.getLogger(__name__)
 
@@ -187,19 +188,16 @@ _LIVE = ReconstructionParams(max_gap_fraction=1.0)  # for display: drop the samp
 
 def reused_starts(preview, devices: DeviceSet, paths: list[planning.SweepPath], params: AcquisitionParams):
     """The previewed sweeps' transfers (`preview_sweeps`) when the run would plan the same: the
-    same paths and parameters, the gate's obstacles unchanged since (the capture still checks,
-    per sweep, that the robot is where each transfer starts). None otherwise."""
-    r = None if preview is None else getattr(preview, "plan", None)
-    if not r or "sweep_starts" not in r or r["obstacles_version"] != devices.envelope.obstacles_version:
+    same paths, and parameters and gate obstacles unchanged since (`workflow.preview.reusable`;
+    the capture still checks, per sweep, that the robot is where each transfer starts). None
+    otherwise."""
+    r = reusable(preview, devices, params)
+    if r is None or "sweep_starts" not in r:
         return None
     same_paths = len(r["paths"]) == len(paths) and all(
         a is b or (np.allclose(a.T_start, b.T_start) and np.allclose(a.T_end, b.T_end) and a.speed_m_s == b.speed_m_s)
         for a, b in zip(r["paths"], paths))
-    try:
-        same_params = r["params"] is params or bool(r["params"] == params)
-    except (ValueError, TypeError):  # fields that do not compare as one truth value
-        same_params = False
-    return r["sweep_starts"] if same_paths and same_params else None
+    return r["sweep_starts"] if same_paths else None
 
 
 def live_points(block: SampleBlock, robot: Robot, T_C_L: np.ndarray) -> np.ndarray:

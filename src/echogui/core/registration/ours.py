@@ -204,7 +204,7 @@ def register_ours(template, cands, ctx: ScanContext, params: RegistrationParams)
             attempts.append(attempt)
             if entry is not None:
                 located.append(entry)
-    fits = []
+    best = None  # the full model's fit at the located chest
     if located:
         # the located chest is the one with the best surface score *and* fit objective (data +
         # the shape prior): a place the model explains only by bending far from every member
@@ -212,7 +212,7 @@ def register_ours(template, cands, ctx: ScanContext, params: RegistrationParams)
         # scan it covers (tune family: the surface score alone slid 12 of 80 chests > 20 mm,
         # most 5-7 cm headward, the wrong placement always the costlier fit)
         located.sort(key=lambda x: x[3])
-        s_loc, f_loc, vc, _ = located[0]
+        score, f_loc, _, _ = located[0]
         try:
             f = sm.fit(model, pts, nrm, f_loc.T_B_P, np.r_[f_loc.coefficients, np.zeros(len(model.sd) - len(stiff.sd))],
                        sp, tree=tree, pose_prior=(f_loc.T_B_P, op.pose_sigma_m, np.radians(op.pose_sigma_deg)))
@@ -221,12 +221,10 @@ def register_ours(template, cands, ctx: ScanContext, params: RegistrationParams)
         else:
             s = _score(f.vertices_B, f.T_B_P, footprint, pts, nrm, tree, op.score_cap_m, sp.occlusion_m)
             attempts.append(Attempt("model", "fit", 1.0, f.coverage, f.rms_m, f"shape: score {s * 1000:.1f} mm"))
-            fits.append((s_loc, f, vc))
+            best = f
     tm["fit_s"] = time.perf_counter() - t0
-    if not fits:
+    if best is None:
         return _failed(ctx, "the chest model fit failed from every start", attempts, frame)
-    fits.sort(key=lambda x: x[0])
-    score, best, vc = fits[0]
     # every placement weighed by the criterion that chose (score + cost), so that a place the
     # surface score alone prefers still counts as a doubt
     alternatives = [(x[3], x[1].point_B) for x in located] + [(x[5], x[4]) for x in scored]
